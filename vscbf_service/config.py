@@ -1,0 +1,390 @@
+"""Typed configuration, loaded from TOML and validated on load.
+
+Every section is a frozen dataclass. The loader walks the dataclass fields: a key
+that no field declares, a value of the wrong type or shape, a gain matrix that is
+not symmetric positive definite, or a bound box that does not contain its nominal
+value is refused with a :class:`~vscbf_service.errors.ConfigError` that names the
+file and the dotted key.
+
+Value kinds (chosen by the field's annotation):
+
+- ``float``/``int``/``bool``/``str`` and ``Literal[...]`` choices;
+- ``Vector`` (a fixed-length tuple of floats, the length in the field's metadata);
+- ``Interval`` (``[lo, hi]`` with lo <= hi) and ``Intervals`` (a list of them);
+- ``Gain`` (an n x n symmetric positive-definite matrix, written either as its
+  diagonal ``[a, b]`` or in full ``[[a, 0], [0, b]]``);
+- a nested section (another dataclass).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from vscbf_service.errors import ConfigError
+
+Vector = tuple[float, ...]
+Interval = tuple[float, float]
+Intervals = tuple[Interval, ...]
+Gain = tuple[tuple[float, ...], ...]
+
+_UR3_SPEED_LIMITS_RAD_S: Vector = (math.pi, math.pi, math.pi, 2 * math.pi, 2 * math.pi, 2 * math.pi)
+
+
+def _vec(n: int, default: Vector, doc: str = "") -> Any:
+    return field(default=default, metadata={"length": n, "doc": doc})
+
+
+def _intervals(n: int, default: Intervals) -> Any:
+    return field(default=default, metadata={"length": n})
+
+
+def _gain(n: int, diagonal: Vector) -> Any:
+    full = tuple(tuple(diagonal[i] if i == j else 0.0 for j in range(n)) for i in range(n))
+    return field(default=full, metadata={"size": n})
+
+
+def gain_matrix(gain: Gain) -> np.ndarray:
+    """A configured gain as a float array."""
+    return np.array(gain, dtype=float)
+
+
+class _Context:
+    """Where a value came from, for error messages."""
+
+    def __init__(self, file: str | Path | None):
+        self.file = file
+
+    def error(self, key: str, message: str) -> ConfigError:
+        return ConfigError(message, file=self.file, key=key)
+
+
+# --------------------------------------------------------------------------- sections
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """The manipulator: model and speed limits."""
+
+    model: Literal["ur3"] = "ur3"
+    flange_frame: str = "tool0"
+    #: hardware joint speed limits [rad/s] (UR3: 180 deg/s base to elbow, 360 deg/s wrists)
+    speed_limits_rad_s: Vector = _vec(6, _UR3_SPEED_LIMITS_RAD_S)
+    #: the lower operating limit that the controller and filter use [rad/s]
+    operating_speed_limits_rad_s: Vector = _vec(6, (0.6, 0.6, 0.6, 1.2, 1.2, 1.2))
+
+    def _validate(self, ctx: _Context, key: str) -> None:
+        for i, (op, hw) in enumerate(
+            zip(self.operating_speed_limits_rad_s, self.speed_limits_rad_s, strict=True)
+        ):
+            if hw <= 0:
+                raise ctx.error(f"{key}.speed_limits_rad_s[{i}]", f"must be > 0, got {hw}")
+            if not 0 < op <= hw:
+                raise ctx.error(
+                    f"{key}.operating_speed_limits_rad_s[{i}]",
+                    f"must be in (0, {hw}] (the hardware limit), got {op}",
+                )
+
+
+@dataclass(frozen=True)
+class CameraPhysicalConfig:
+    """Physical camera parameters: pinhole intrinsics and the mounting on the flange.
+
+    ``mount_xyz_m`` is the camera's optical centre in the flange frame [m];
+    ``mount_rpy_rad`` its orientation, R = Rz(yaw) Ry(pitch) Rx(roll) [rad], with the
+    optical axis along the camera's +z.
+    """
+
+    fx_px: float = 615.0
+    fy_px: float = 615.0
+    cx_px: float = 320.0
+    cy_px: float = 240.0
+    mount_xyz_m: Vector = _vec(3, (0.0, -0.07, 0.02))
+    mount_rpy_rad: Vector = _vec(3, (0.0, 0.0, 0.0))
+
+
+@dataclass(frozen=True)
+class CameraBoundsConfig:
+    """Assumption 1: the known box that the true physical parameters lie in."""
+
+    fx_px: Interval = (492.0, 738.0)
+    fy_px: Interval = (492.0, 738.0)
+    cx_px: Interval = (290.0, 350.0)
+    cy_px: Interval = (210.0, 270.0)
+    mount_xyz_m: Intervals = _intervals(3, ((-0.02, 0.02), (-0.09, -0.05), (0.0, 0.04)))
+    mount_rpy_rad: Intervals = _intervals(
+        3, ((-0.0873, 0.0873), (-0.0873, 0.0873), (-0.0873, 0.0873))
+    )
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The eye-in-hand camera as the controller knows it: a nominal guess and a box."""
+
+    width_px: int = 640
+    height_px: int = 480
+    #: y_ξ, the constant pixel of the end effector in the image [px]
+    end_effector_px: Vector = _vec(2, (320.0, 420.0))
+    nominal: CameraPhysicalConfig = field(default_factory=CameraPhysicalConfig)
+    bounds: CameraBoundsConfig = field(default_factory=CameraBoundsConfig)
+
+    def _validate(self, ctx: _Context, key: str) -> None:
+        if self.width_px <= 0 or self.height_px <= 0:
+            raise ctx.error(f"{key}.width_px", "image size must be positive")
+        n, b = self.nominal, self.bounds
+        for name in ("fx_px", "fy_px", "cx_px", "cy_px"):
+            lo, hi = getattr(b, name)
+            value = getattr(n, name)
+            if not lo <= value <= hi:
+                raise ctx.error(
+                    f"{key}.bounds.{name}",
+                    f"[{lo}, {hi}] does not contain the nominal value {key}.nominal.{name} = {value}",
+                )
+        for lo_hi_name in ("fx_px", "fy_px"):
+            if getattr(b, lo_hi_name)[0] <= 0:
+                raise ctx.error(f"{key}.bounds.{lo_hi_name}", "focal lengths must be > 0")
+        for name in ("mount_xyz_m", "mount_rpy_rad"):
+            for i, ((lo, hi), value) in enumerate(
+                zip(getattr(b, name), getattr(n, name), strict=True)
+            ):
+                if not lo <= value <= hi:
+                    raise ctx.error(
+                        f"{key}.bounds.{name}[{i}]",
+                        f"[{lo}, {hi}] does not contain the nominal value "
+                        f"{key}.nominal.{name}[{i}] = {value}",
+                    )
+        u, v = self.end_effector_px
+        if not (0 <= u < self.width_px and 0 <= v < self.height_px):
+            raise ctx.error(f"{key}.end_effector_px", f"({u}, {v}) is outside the image")
+
+
+@dataclass(frozen=True)
+class WorkspaceConfig:
+    """Where tracked points (target, obstacles) can be, in the robot base frame [m]."""
+
+    point_box_m: Intervals = _intervals(3, ((-0.45, 0.45), (-0.55, 0.1), (-0.05, 0.35)))
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """The adaptive estimator (27b), (34) with MATH.md's corrections."""
+
+    #: number of informative samples kept (the paper's k >= 20)
+    memory_size: int = 24
+    #: K (3x3), weight of the sample errors e_j ∈ R³
+    K: Gain = _gain(3, (1.0, 1.0, 1.0))
+    #: Γ = gamma * diag(1 / s_k²) with s_k the box width of θ_k ("box"), or gamma * I ("none")
+    gamma: float = 20.0
+    scaling: Literal["box", "none"] = "box"
+    #: a pose must bring at least this much new information (leverage) to enter the memory
+    min_leverage: float = 0.05
+
+    def _validate(self, ctx: _Context, key: str) -> None:
+        if self.memory_size < 20:
+            raise ctx.error(f"{key}.memory_size", f"must be >= 20 (39 parameters), got {self.memory_size}")
+        if self.gamma <= 0:
+            raise ctx.error(f"{key}.gamma", f"must be > 0, got {self.gamma}")
+        if self.min_leverage < 0:
+            raise ctx.error(f"{key}.min_leverage", f"must be >= 0, got {self.min_leverage}")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """The nominal controller (27a), û = −Âᵀ B Δy."""
+
+    B: Gain = _gain(2, (2e-5, 2e-5))
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """The safety filter (44) with the VS-CBF (46)."""
+
+    mode: Literal["exact", "paper", "off"] = "exact"
+    #: λ of (41) [m/px²]
+    lambda_m_per_px2: float = 1e-5
+    #: d_s of (41) [m]
+    d_s_m: float = 0.08
+    #: α(h) = gamma * h [1/s]
+    gamma_per_s: float = 3.0
+    #: weight of the slack that keeps the QP solvable when an h_i < 0
+    slack_weight: float = 1e6
+    #: obstacle rows kept in the QP (more visible obstacles are refused)
+    max_obstacles: int = 4
+    eps_abs: float = 1e-7
+    eps_rel: float = 1e-7
+    max_iter: int = 4000
+
+    def _validate(self, ctx: _Context, key: str) -> None:
+        for name in ("lambda_m_per_px2", "d_s_m", "gamma_per_s", "slack_weight", "eps_abs", "eps_rel"):
+            if getattr(self, name) <= 0:
+                raise ctx.error(f"{key}.{name}", f"must be > 0, got {getattr(self, name)}")
+        if not 1 <= self.max_obstacles <= 16:
+            raise ctx.error(f"{key}.max_obstacles", f"must be in [1, 16], got {self.max_obstacles}")
+        if self.max_iter < 10:
+            raise ctx.error(f"{key}.max_iter", f"must be >= 10, got {self.max_iter}")
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """The control loop's timing."""
+
+    rate_hz: float = 30.0
+    #: duration of the excitation phase that fills the estimators' memories [s]
+    excitation_s: float = 4.0
+    #: joint amplitude of the excitation motions [rad]
+    excitation_amplitude_rad: float = 0.06
+
+    def _validate(self, ctx: _Context, key: str) -> None:
+        if self.rate_hz <= 0:
+            raise ctx.error(f"{key}.rate_hz", f"must be > 0, got {self.rate_hz}")
+        if self.excitation_s < 0:
+            raise ctx.error(f"{key}.excitation_s", f"must be >= 0, got {self.excitation_s}")
+
+
+@dataclass(frozen=True)
+class VscbfConfig:
+    """The root of a vscbf configuration file."""
+
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    workspace: WorkspaceConfig = field(default_factory=WorkspaceConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def config_dir() -> Path:
+    """The project's ``config/`` directory."""
+    return Path(__file__).resolve().parent.parent / "config"
+
+
+def load_config(path: str | Path | None = None) -> VscbfConfig:
+    """Load and validate a configuration file (default: ``config/core.toml``)."""
+    path = Path(path) if path is not None else config_dir() / "core.toml"
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError as error:
+        raise ConfigError("no such file", file=path) from error
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"not valid TOML: {error}", file=path) from error
+    return config_from_mapping(data, file=path)
+
+
+def config_from_mapping(data: Mapping[str, Any], *, file: str | Path | None = None) -> VscbfConfig:
+    """Build a validated :class:`VscbfConfig` from nested mappings (parsed TOML)."""
+    return _build(VscbfConfig, data, "", _Context(file))
+
+
+def _build(cls: type, data: Any, key: str, ctx: _Context) -> Any:
+    where = key or "(top level)"
+    if not isinstance(data, Mapping):
+        raise ctx.error(where, f"must be a table, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        first = f"{key}.{unknown[0]}" if key else unknown[0]
+        raise ctx.error(first, f"unknown key (known keys here: {', '.join(sorted(fields))})")
+    values = {}
+    for name, value in data.items():
+        sub = f"{key}.{name}" if key else name
+        values[name] = _convert(hints[name], fields[name], value, sub, ctx)
+    obj = cls(**values)
+    validate = getattr(obj, "_validate", None)
+    if validate is not None:
+        validate(ctx, key)
+    return obj
+
+
+def _number(value: Any, key: str, ctx: _Context) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ctx.error(key, f"must be a number, got {type(value).__name__} {value!r}")
+    if not math.isfinite(value):
+        raise ctx.error(key, f"must be finite, got {value}")
+    return float(value)
+
+
+def _convert(hint: Any, f: dataclasses.Field[Any], value: Any, key: str, ctx: _Context) -> Any:
+    if dataclasses.is_dataclass(hint):
+        return _build(typing.cast(type, hint), value, key, ctx)
+    if typing.get_origin(hint) is Literal:
+        choices = typing.get_args(hint)
+        if value not in choices:
+            raise ctx.error(key, f"must be one of {', '.join(map(repr, choices))}, got {value!r}")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ctx.error(key, f"must be true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ctx.error(key, f"must be an integer, got {type(value).__name__} {value!r}")
+        return value
+    if hint is float:
+        return _number(value, key, ctx)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ctx.error(key, f"must be a string, got {type(value).__name__} {value!r}")
+        return value
+    if hint == Interval:
+        return _interval(value, key, ctx)
+    if hint == Intervals:
+        n = f.metadata["length"]
+        if not isinstance(value, list) or len(value) != n:
+            raise ctx.error(key, f"must be a list of {n} [lo, hi] pairs, got {value!r}")
+        return tuple(_interval(v, f"{key}[{i}]", ctx) for i, v in enumerate(value))
+    if hint == Gain:
+        return _gain_value(value, f.metadata["size"], key, ctx)
+    if hint == Vector:
+        n = f.metadata["length"]
+        if not isinstance(value, list) or len(value) != n:
+            raise ctx.error(key, f"must be a list of {n} numbers, got {value!r}")
+        return tuple(_number(v, f"{key}[{i}]", ctx) for i, v in enumerate(value))
+    raise TypeError(f"config field {key} has an unsupported annotation {hint!r}")  # pragma: no cover
+
+
+def _interval(value: Any, key: str, ctx: _Context) -> Interval:
+    if not isinstance(value, list) or len(value) != 2:
+        raise ctx.error(key, f"must be an interval [lo, hi], got {value!r}")
+    lo, hi = (_number(v, key, ctx) for v in value)
+    if lo > hi:
+        raise ctx.error(key, f"interval [{lo}, {hi}] has lo > hi")
+    return (lo, hi)
+
+
+def _gain_value(value: Any, n: int, key: str, ctx: _Context) -> Gain:
+    if not isinstance(value, list) or len(value) != n:
+        raise ctx.error(key, f"must be a {n}x{n} matrix or its diagonal ({n} numbers), got {value!r}")
+    if all(not isinstance(v, list) for v in value):
+        diag = [_number(v, f"{key}[{i}]", ctx) for i, v in enumerate(value)]
+        matrix = np.diag(diag)
+    else:
+        rows = []
+        for i, row in enumerate(value):
+            if not isinstance(row, list) or len(row) != n:
+                raise ctx.error(f"{key}[{i}]", f"must be a row of {n} numbers, got {row!r}")
+            rows.append([_number(v, f"{key}[{i}][{j}]", ctx) for j, v in enumerate(row)])
+        matrix = np.array(rows)
+    if not np.allclose(matrix, matrix.T, rtol=1e-12, atol=0.0):
+        raise ctx.error(key, "gain matrix must be symmetric")
+    try:
+        np.linalg.cholesky(matrix)
+    except np.linalg.LinAlgError:
+        eig = np.linalg.eigvalsh(matrix)
+        raise ctx.error(
+            key, f"gain matrix must be positive definite (smallest eigenvalue {eig.min():.3g})"
+        ) from None
+    return tuple(tuple(float(x) for x in row) for row in matrix)
