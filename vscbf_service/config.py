@@ -132,7 +132,7 @@ class CameraConfig:
     width_px: int = 640
     height_px: int = 480
     #: y_ξ, the constant pixel of the end effector in the image [px]
-    end_effector_px: Vector = _vec(2, (320.0, 420.0))
+    end_effector_px: Vector = _vec(2, (320.0, 330.0))
     nominal: CameraPhysicalConfig = field(default_factory=CameraPhysicalConfig)
     bounds: CameraBoundsConfig = field(default_factory=CameraBoundsConfig)
 
@@ -170,7 +170,7 @@ class CameraConfig:
 class WorkspaceConfig:
     """Where tracked points (target, obstacles) can be, in the robot base frame [m]."""
 
-    point_box_m: Intervals = _intervals(3, ((-0.45, 0.45), (-0.55, 0.1), (-0.05, 0.35)))
+    point_box_m: Intervals = _intervals(3, ((-0.45, 0.45), (-0.55, 0.1), (-0.05, 0.5)))
 
 
 @dataclass(frozen=True)
@@ -182,7 +182,7 @@ class EstimatorConfig:
     #: K (3x3), weight of the sample errors e_j ∈ R³
     K: Gain = _gain(3, (1.0, 1.0, 1.0))
     #: Γ = gamma * diag(1 / s_k²) with s_k the box width of θ_k ("box"), or gamma * I ("none")
-    gamma: float = 20.0
+    gamma: float = 0.05
     scaling: Literal["box", "none"] = "box"
     #: a pose must bring at least this much new information (leverage) to enter the memory
     min_leverage: float = 0.05
@@ -200,7 +200,7 @@ class EstimatorConfig:
 class ControllerConfig:
     """The nominal controller (27a), û = −Âᵀ B Δy."""
 
-    B: Gain = _gain(2, (2e-5, 2e-5))
+    B: Gain = _gain(2, (5e-6, 5e-6))
 
 
 @dataclass(frozen=True)
@@ -218,8 +218,8 @@ class FilterConfig:
     slack_weight: float = 1e6
     #: obstacle rows kept in the QP (more visible obstacles are refused)
     max_obstacles: int = 4
-    eps_abs: float = 1e-7
-    eps_rel: float = 1e-7
+    eps_abs: float = 1e-6
+    eps_rel: float = 1e-6
     max_iter: int = 4000
 
     def _validate(self, ctx: _Context, key: str) -> None:
@@ -240,7 +240,7 @@ class LoopConfig:
     #: duration of the excitation phase that fills the estimators' memories [s]
     excitation_s: float = 4.0
     #: joint amplitude of the excitation motions [rad]
-    excitation_amplitude_rad: float = 0.06
+    excitation_amplitude_rad: float = 0.25
 
     def _validate(self, ctx: _Context, key: str) -> None:
         if self.rate_hz <= 0:

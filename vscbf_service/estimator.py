@@ -88,6 +88,15 @@ class SampleMemory:
         Rinv = self._information_inverse()
         Rinv_r = Rinv @ r
         leverage = float(r @ Rinv_r)
+        if self.count > 0:
+            # A near-duplicate of a stored sample adds (almost) no new direction, yet its
+            # leverage r ᵀR⁻¹r can be large (≈ 1 while the memory is rank deficient), and
+            # duplicating a high-leverage sample can even raise det R. Refuse a sample
+            # whose difference to the nearest stored one brings too little leverage.
+            diff = self.r[: self.count] - r
+            novelty = float(np.min(np.einsum("ij,jk,ik->i", diff, Rinv, diff)))
+            if novelty <= self.min_leverage:
+                return False
         if self.count < self.capacity:
             if self.count > 0 and leverage < self.min_leverage:
                 return False

@@ -146,10 +146,13 @@ class SafetyFilter:
         self._A_dense[self._r_cbf, self._islack] = np.eye(m)
         self._A_dense[self._r_slack, self._islack] = np.eye(m)
 
-        w = cfg.slack_weight
-        p_diag = np.concatenate([np.full(n, 2.0), np.full(_N_TAU, 1e-8), np.full(m, 2.0 * w)])
+        # The slack is an exact (L1) penalty: linear weight w, unit curvature. A large
+        # curvature instead would wreck OSQP's conditioning even while the slack is
+        # pinned to 0. τ gets a tiny linear cost that pushes it onto |P u| without
+        # biasing u, and is pinned to 0 while no exact row uses it.
+        p_diag = np.concatenate([np.full(n, 2.0), np.full(_N_TAU, 1e-9), np.full(m, 2.0)])
         self._q = np.zeros(self.nx)
-        self._q[self._islack] = w
+        self._q[self._itau] = 1e-6
         self._l = np.full(self.nc, -_INF)
         self._u = np.full(self.nc, _INF)
         self._l[self._r_box], self._u[self._r_box] = -self.limits, self.limits
@@ -162,7 +165,7 @@ class SafetyFilter:
             self._solver.setup(
                 sp.diags(p_diag, format="csc"), self._q, A, self._l, self._u,
                 eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
-                polishing=True, warm_starting=True, verbose=False,
+                polishing=False, warm_starting=True, verbose=False,
             )
         except Exception as error:  # osqp raises ValueError and its own types
             raise SolverError(f"OSQP setup failed: {error}") from error
@@ -232,6 +235,16 @@ class SafetyFilter:
         slack_rows = np.arange(self._r_slack.start, self._r_slack.stop)
         lower[cbf_rows] = -_INF
         upper[slack_rows] = 0.0
+        self._q[self._islack] = 0.0
+        # τ rows: τ >= ±P u while an exact row is present, else τ pinned to 0 (and the
+        # u coefficients zeroed, so the rows say 0 <= τ <= 0).
+        uses_tau = self.mode == "exact" and len(rows) > 0
+        tau_upper = _INF if uses_tau else 0.0
+        upper[self._r_tau_minus] = tau_upper
+        upper[self._r_tau_plus] = tau_upper
+        if not uses_tau:
+            A[self._r_tau_minus, self._iu] = 0.0
+            A[self._r_tau_plus, self._iu] = 0.0
         for i in range(len(rows)):
             A[cbf_rows[i], self._iu] = mode_lin[i]
             if self.mode == "exact":
@@ -239,6 +252,7 @@ class SafetyFilter:
             lower[cbf_rows[i]] = mode_rhs[i]
             if mode_rhs[i] > 0.0:  # u = 0 does not meet the row: allow the slack
                 upper[slack_rows[i]] = _INF
+                self._q[self._islack.start + i] = cfg.slack_weight
         self._q[self._iu] = -2.0 * u_nom
         self._solver.update(q=self._q, l=lower, u=upper, Ax=A[self._gather])
         try:
