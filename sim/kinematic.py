@@ -52,6 +52,25 @@ def excitation_velocity(t_s: float, amplitude_rad: float, period_s: float) -> np
     return amplitude_rad / _EXCITATION_CYCLES * w * np.cos(w * t_s + _EXCITATION_PHASE)
 
 
+def excitation_offset(t_s: float, amplitude_rad: float, period_s: float) -> np.ndarray:
+    """Joint offsets [rad] of the excitation from its start pose (integral of the above)."""
+    w = 2 * math.pi * _EXCITATION_CYCLES / period_s
+    return amplitude_rad / _EXCITATION_CYCLES * (np.sin(w * t_s + _EXCITATION_PHASE) - np.sin(_EXCITATION_PHASE))
+
+
+def excitation_command(
+    t_s: float, q: np.ndarray, q_start: np.ndarray, amplitude_rad: float, period_s: float,
+    gain_per_s: float = 2.0,
+) -> np.ndarray:
+    """Excitation reference velocity [rad/s], tracking q_start + offset(t) in joint space.
+
+    The feedback term keeps the excitation on its path when the safety filter has
+    changed earlier commands, so such changes do not accumulate into a drift.
+    """
+    target = q_start + excitation_offset(t_s, amplitude_rad, period_s)
+    return excitation_velocity(t_s, amplitude_rad, period_s) + gain_per_s * (target - q)
+
+
 @dataclass(frozen=True)
 class PointObstacle:
     """An obstacle reduced to a point ᵇx [m] with a constant pixel radius r_O [px]."""
@@ -173,7 +192,8 @@ def run_kinematic(
             q, dt, target, obstacles,
             y_d_px=scenario.y_d_px if phase == "servo" else None,
             u_reference=(
-                excitation_velocity(t, cfg.loop.excitation_amplitude_rad, cfg.loop.excitation_s)
+                excitation_command(t, q, scenario.q0, cfg.loop.excitation_amplitude_rad,
+                                   cfg.loop.excitation_s)
                 if excite else None
             ),
             phase=phase,

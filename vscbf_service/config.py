@@ -182,7 +182,7 @@ class EstimatorConfig:
     #: K (3x3), weight of the sample errors e_j ∈ R³
     K: Gain = _gain(3, (1.0, 1.0, 1.0))
     #: Γ = gamma * diag(1 / s_k²) with s_k the box width of θ_k ("box"), or gamma * I ("none")
-    gamma: float = 0.05
+    gamma: float = 0.005
     scaling: Literal["box", "none"] = "box"
     #: a pose must bring at least this much new information (leverage) to enter the memory
     min_leverage: float = 0.05

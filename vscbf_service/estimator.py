@@ -79,12 +79,22 @@ class SampleMemory:
         self.R = np.zeros((N_ROW, N_ROW))
         self.S = np.zeros((3, N_ROW))  # Σ_j s_j r_jᵀ
         self.version = 0  # bumped whenever the stored samples change
+        self._cond: tuple[int, float] = (-1, float("inf"))
+        self._last_offered: np.ndarray | None = None
 
     def _information_inverse(self) -> np.ndarray:
         return np.linalg.inv(self.R + self._eps * np.eye(N_ROW))
 
-    def offer(self, r: np.ndarray, s: np.ndarray) -> bool:
-        """Offer a sample; keep it if it brings information. Returns whether kept."""
+    def offer(self, r: np.ndarray, s: np.ndarray, min_change: float = 1e-3) -> bool:
+        """Offer a sample; keep it if it brings information. Returns whether kept.
+
+        A pose whose regressor row moved less than ``min_change`` since the last offer
+        is not evaluated (it cannot bring information; this keeps the cycle cheap).
+        """
+        last = self._last_offered
+        if last is not None and float(np.max(np.abs(r - last))) < min_change:
+            return False
+        self._last_offered = r.copy()
         Rinv = self._information_inverse()
         Rinv_r = Rinv @ r
         leverage = float(r @ Rinv_r)
@@ -131,10 +141,14 @@ class SampleMemory:
 
     def condition_number(self) -> float:
         """Condition number of the stack [r_1ᵀ; …; r_kᵀ] (inf below rank 13)."""
-        if self.count < N_ROW:
-            return float("inf")
-        sv = np.linalg.svd(self.r[: self.count], compute_uv=False)
-        return float(sv[0] / sv[-1]) if sv[-1] > 1e-12 * sv[0] else float("inf")
+        if self._cond[0] == self.version:
+            return self._cond[1]
+        value = float("inf")
+        if self.count >= N_ROW:
+            sv = np.linalg.svd(self.r[: self.count], compute_uv=False)
+            value = float(sv[0] / sv[-1]) if sv[-1] > 1e-12 * sv[0] else float("inf")
+        self._cond = (self.version, value)
+        return value
 
 
 class AdaptiveEstimator:

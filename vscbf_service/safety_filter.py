@@ -186,6 +186,35 @@ class SafetyFilter:
             * self.box_width_norm
         )
 
+    def constraint_data(
+        self, P: np.ndarray, rows: Sequence[ObstacleRow]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per obstacle: h, the exact row's linear part, β, and the mode's row (lin, rhs).
+
+        The mode's row reads ``mode_lin @ u − β @ τ >= mode_rhs`` (β only in ``exact``).
+        """
+        cfg = self.cfg
+        lam, gamma = cfg.lambda_m_per_px2, cfg.gamma_per_s
+        k = len(rows)
+        h = np.zeros(k)
+        exact_lin = np.zeros((k, self.n))
+        beta = np.zeros((k, _N_TAU))
+        mode_lin = np.zeros((k, self.n))
+        mode_rhs = np.zeros(k)
+        for i, row in enumerate(rows):
+            meas = row.measurement.checked(row.name)
+            h[i] = cbf.barrier(meas, self.y_xi, lam, cfg.d_s_m)
+            c = cbf.rate_coefficients(meas, self.y_xi, lam)
+            exact_lin[i] = cbf.rate_row(c, self.mid, P)
+            beta[i] = cbf.robust_weights(c, self.half)
+            if self.mode == "paper":
+                mode_lin[i] = cbf.rate_row(c, row.theta_hat, P)
+                mode_rhs[i] = -gamma * h[i] + self.paper_bound(row, P)
+            else:
+                mode_lin[i] = exact_lin[i]
+                mode_rhs[i] = -gamma * h[i]
+        return h, exact_lin, beta, mode_lin, mode_rhs
+
     def solve(self, u_nom: np.ndarray, P: np.ndarray, rows: Sequence[ObstacleRow]) -> FilterResult:
         """Filter û [rad/s] at the motion regressor P(q) with the visible obstacles."""
         t0 = time.perf_counter()
@@ -199,25 +228,8 @@ class SafetyFilter:
                 f"{len(rows)} obstacles visible but the filter has rows for {self.m_max} "
                 "(filter.max_obstacles)",
             )
-        lam, gamma = cfg.lambda_m_per_px2, cfg.gamma_per_s
-        h = np.zeros(len(rows))
-        exact_lin = np.zeros((len(rows), self.n))
-        beta = np.zeros((len(rows), _N_TAU))
-        mode_lin = np.zeros((len(rows), self.n))
-        mode_rhs = np.zeros(len(rows))
-        for i, row in enumerate(rows):
-            meas = row.measurement.checked(row.name)
-            h[i] = cbf.barrier(meas, self.y_xi, lam, cfg.d_s_m)
-            c = cbf.rate_coefficients(meas, self.y_xi, lam)
-            exact_lin[i] = cbf.rate_row(c, self.mid, P)
-            beta[i] = cbf.robust_weights(c, self.half)
-            if self.mode == "paper":
-                mode_lin[i] = cbf.rate_row(c, row.theta_hat, P)
-                mode_rhs[i] = -gamma * h[i] + self.paper_bound(row, P)
-            else:
-                mode_lin[i] = exact_lin[i]
-                mode_rhs[i] = -gamma * h[i]
-
+        gamma = cfg.gamma_per_s
+        h, exact_lin, beta, mode_lin, mode_rhs = self.constraint_data(P, rows)
         P12 = P[:_N_TAU]
         if self.mode == "off":
             u = np.clip(u_nom, -self.limits, self.limits)

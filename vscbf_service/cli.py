@@ -1,0 +1,110 @@
+"""The ``vscbf`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from vscbf_service.errors import VscbfError
+
+
+def _json_default(value: object) -> object:
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    raise TypeError(f"not JSON serialisable: {value!r}")
+
+
+def _dump(obj: object) -> str:
+    def clean(x: object) -> object:
+        if isinstance(x, float) and not math.isfinite(x):
+            return None if math.isnan(x) else ("inf" if x > 0 else "-inf")
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, list | tuple):
+            return [clean(v) for v in x]
+        return x
+
+    return json.dumps(clean(obj), indent=2, default=_json_default)
+
+
+def _cmd_demo_kinematic(args: argparse.Namespace) -> int:
+    from sim.kinematic import default_scenario, run_kinematic
+    from vscbf_service.config import load_config
+    from vscbf_service.plots import plot_kinematic_run
+
+    cfg = load_config(args.config)
+    modes = ["exact", "paper", "off"] if args.mode == "all" else [args.mode]
+    scenario = default_scenario(cfg, seed=args.seed)
+    out = Path(args.out)
+    summaries = {}
+    for mode in modes:
+        run = run_kinematic(cfg, scenario, mode=mode, max_time_s=args.max_time)
+        summary = run.summary()
+        summary["seed"] = args.seed
+        summaries[mode] = summary
+        files = plot_kinematic_run(run, out / mode)
+        (out / mode / "summary.json").write_text(_dump(summary))
+        print(f"[{mode}] min h {summary['min_h']:.4f} m, final error "
+              f"{summary['final_pixel_error_px']:.3f} px, time to goal {summary['time_to_goal_s']:.2f} s, "
+              f"theta error {summary['theta_rel_err_final']:.2e}; plots: "
+              + ", ".join(str(f) for f in files))
+    (out / "summary.json").write_text(_dump(summaries))
+    print(_dump(summaries))
+    return 0
+
+
+def _cmd_bench_control(args: argparse.Namespace) -> int:
+    from vscbf_service.bench import bench_control
+    from vscbf_service.config import load_config
+
+    print(_dump(bench_control(load_config(args.config), cycles=args.cycles, seed=args.seed)))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="vscbf",
+        description="Adaptive visual-servoing CBF for a UR3 with an uncalibrated eye-in-hand RGB-D camera.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    demo = sub.add_parser("demo", help="closed-loop demonstrations")
+    demo_sub = demo.add_subparsers(dest="demo", metavar="DEMO", required=True)
+    kin = demo_sub.add_parser(
+        "kinematic",
+        help="the control core in closed loop through the true projection (no rendering)",
+    )
+    kin.add_argument("--config", help="configuration file (default config/core.toml)")
+    kin.add_argument("--mode", choices=["exact", "paper", "off", "all"], default="all")
+    kin.add_argument("--seed", type=int, default=0, help="seed of the miscalibrated true camera")
+    kin.add_argument("--max-time", type=float, default=25.0, help="simulated time limit [s]")
+    kin.add_argument("--out", default="runs/demo-kinematic", help="output directory")
+    kin.set_defaults(func=_cmd_demo_kinematic)
+
+    bench = sub.add_parser("bench", help="benchmarks (print one JSON object)")
+    bench_sub = bench.add_subparsers(dest="bench", metavar="BENCH", required=True)
+    ctl = bench_sub.add_parser("control", help="full control cycles on closed-loop trajectories")
+    ctl.add_argument("--config", help="configuration file (default config/core.toml)")
+    ctl.add_argument("--cycles", type=int, default=10_000)
+    ctl.add_argument("--seed", type=int, default=0)
+    ctl.set_defaults(func=_cmd_bench_control)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``vscbf`` console script."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except VscbfError as error:
+        print(f"vscbf: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
