@@ -514,8 +514,8 @@ class RTDEClient(RobotInterface):
                 self._state = state
                 self.packages_received += 1
                 self._state_event.notify_all()
-        elif packet.type == PacketType.TEXT_MESSAGE:
-            self._unexpected(packet, "streaming")
+        elif packet.type in (PacketType.TEXT_MESSAGE, PacketType.PAUSE):
+            self._unexpected(packet, "streaming")  # P: the reply to close()'s pause
         else:
             _log.warning("unexpected RTDE packet %s while streaming", packet.name)
 

@@ -41,7 +41,7 @@ from enum import IntEnum
 PROGRAM_NAME = "vscbf_control"
 SCRIPT_VERSION = 1
 _HEADER_RE = re.compile(
-    r"^# vscbf control program v(?P<version>\d+): base=(?P<base>\d+) "
+    r"^\s*# vscbf control program v(?P<version>\d+): base=(?P<base>\d+) "
     r"period=(?P<period>[0-9.]+) watchdog_hz=(?P<hz>[0-9.]+) gripper_output=(?P<out>\d+)$",
     re.MULTILINE,
 )

@@ -1,0 +1,57 @@
+"""The robot backend behind the mock controller: what moves when the program commands.
+
+A backend is a joint-space plant stepped by the controller at its motion rate. The
+controller owns modes, safety and the program; the backend owns the joints. The
+kinematic backend (``sim.mock_robot.kinematic``) is the default; a MuJoCo scene plugs
+in by implementing the same four methods.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class BackendState:
+    """The joints after a step.
+
+    ``q_rad`` [rad], ``qd_rad_s`` [rad/s], ``target_q_rad`` / ``target_qd_rad_s`` what
+    the motion controller aims at, ``tcp_pose`` flange ``(x, y, z, rx, ry, rz)`` [m,
+    rad], ``limit_violation`` a message when a joint reached a position limit in the
+    last step (the controller makes it a protective stop), else ''.
+    """
+
+    q_rad: tuple[float, ...]
+    qd_rad_s: tuple[float, ...]
+    target_q_rad: tuple[float, ...]
+    target_qd_rad_s: tuple[float, ...]
+    tcp_pose: tuple[float, ...]
+    limit_violation: str = ""
+
+
+class RobotBackend(abc.ABC):
+    """A UR3 plant: velocity targets in, joint state out."""
+
+    @abc.abstractmethod
+    def set_velocity_target(self, qd_rad_s: Sequence[float], accel_rad_s2: float) -> None:
+        """Accelerate towards joint speeds ``qd`` [rad/s], leading axis at ``accel`` [rad/s²].
+
+        The same semantics as URScript ``speedj``: every joint arrives at once.
+        """
+
+    @abc.abstractmethod
+    def halt(self) -> None:
+        """Stop at once (protective stop): speeds and targets become zero."""
+
+    @abc.abstractmethod
+    def step(self, dt_s: float) -> BackendState:
+        """Advance by ``dt_s`` [s]; return the new state."""
+
+    @abc.abstractmethod
+    def state(self) -> BackendState:
+        """Return the current state without stepping."""
+
+    def set_tool_digital_output(self, index: int, value: bool) -> None:  # noqa: B027
+        """Drive tool digital output ``index`` (the gripper). Default: nothing to drive."""
