@@ -215,7 +215,7 @@ class FilterConfig:
     #: α(h) = gamma * h [1/s]
     gamma_per_s: float = 3.0
     #: weight of the slack that keeps the QP solvable when an h_i < 0
-    slack_weight: float = 1e6
+    slack_weight: float = 1e4
     #: obstacle rows kept in the QP (more visible obstacles are refused)
     max_obstacles: int = 4
     eps_abs: float = 1e-6

@@ -146,11 +146,12 @@ class SafetyFilter:
         self._A_dense[self._r_cbf, self._islack] = np.eye(m)
         self._A_dense[self._r_slack, self._islack] = np.eye(m)
 
-        # The slack is an exact (L1) penalty: linear weight w, unit curvature. A large
-        # curvature instead would wreck OSQP's conditioning even while the slack is
-        # pinned to 0. τ gets a tiny linear cost that pushes it onto |P u| without
-        # biasing u, and is pinned to 0 while no exact row uses it.
+        # A slack costs slack_weight * s², but only while it is allowed: a large curvature
+        # on a slack pinned to 0 would wreck OSQP's conditioning for nothing. τ gets a
+        # tiny linear cost that pushes it onto |P u| without biasing u, and is pinned to
+        # 0 while no exact row uses it.
         p_diag = np.concatenate([np.full(n, 2.0), np.full(_N_TAU, 1e-9), np.full(m, 2.0)])
+        self._p_diag = p_diag.copy()
         self._q = np.zeros(self.nx)
         self._q[self._itau] = 1e-6
         self._l = np.full(self.nc, -_INF)
@@ -169,8 +170,9 @@ class SafetyFilter:
             )
         except Exception as error:  # osqp raises ValueError and its own types
             raise SolverError(f"OSQP setup failed: {error}") from error
-        self._solved = osqp.constant("OSQP_SOLVED")
-        self._solved_inaccurate = osqp.constant("OSQP_SOLVED_INACCURATE")
+        self._accepted_status = {
+            int(osqp.SolverStatus.OSQP_SOLVED), int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+        }
 
     # ---------------------------------------------------------------------------------
 
@@ -248,6 +250,7 @@ class SafetyFilter:
         lower[cbf_rows] = -_INF
         upper[slack_rows] = 0.0
         self._q[self._islack] = 0.0
+        self._p_diag[self._islack] = 2.0
         # τ rows: τ >= ±P u while an exact row is present, else τ pinned to 0 (and the
         # u coefficients zeroed, so the rows say 0 <= τ <= 0).
         uses_tau = self.mode == "exact" and len(rows) > 0
@@ -257,16 +260,19 @@ class SafetyFilter:
         if not uses_tau:
             A[self._r_tau_minus, self._iu] = 0.0
             A[self._r_tau_plus, self._iu] = 0.0
+        row_scale = np.ones(len(rows))
         for i in range(len(rows)):
-            A[cbf_rows[i], self._iu] = mode_lin[i]
+            A[cbf_rows[i], self._iu] = mode_lin[i] / row_scale[i]
             if self.mode == "exact":
-                A[cbf_rows[i], self._itau] = -beta[i]
-            lower[cbf_rows[i]] = mode_rhs[i]
-            if mode_rhs[i] > 0.0:  # u = 0 does not meet the row: allow the slack
-                upper[slack_rows[i]] = _INF
-                self._q[self._islack.start + i] = cfg.slack_weight
+                A[cbf_rows[i], self._itau] = -beta[i] / row_scale[i]
+            lower[cbf_rows[i]] = mode_rhs[i] / row_scale[i]
+            if mode_rhs[i] > 0.0:
+                # u = 0 does not meet the row: allow a slack, at most down to "no worse
+                # than now" (the row at 0), so that u = 0 stays feasible.
+                upper[slack_rows[i]] = mode_rhs[i] / row_scale[i]
+                self._p_diag[self._islack.start + i] = 2.0 * cfg.slack_weight
         self._q[self._iu] = -2.0 * u_nom
-        self._solver.update(q=self._q, l=lower, u=upper, Ax=A[self._gather])
+        self._solver.update(q=self._q, l=lower, u=upper, Ax=A[self._gather], Px=self._p_diag)
         try:
             res = self._solver.solve(raise_error=False)
         except TypeError:  # older osqp without raise_error
@@ -274,13 +280,13 @@ class SafetyFilter:
         status_val = res.info.status_val
         status = str(res.info.status)
         iterations = int(res.info.iter)
-        if status_val not in (self._solved, self._solved_inaccurate) or res.x is None:
+        if int(status_val) not in self._accepted_status or res.x is None:
             return self._fail(u_nom, rows, t0, f"OSQP: {status}", h=h, iterations=iterations)
         x = np.asarray(res.x)
         if not np.all(np.isfinite(x)):
             return self._fail(u_nom, rows, t0, f"OSQP returned non-finite values ({status})", h=h)
         u = np.clip(x[self._iu], -self.limits, self.limits)
-        slack = np.maximum(x[self._islack][: len(rows)], 0.0)
+        slack = np.maximum(x[self._islack][: len(rows)], 0.0) * row_scale
 
         # Check against the exact rows; scale towards 0 where a row with h >= 0 is missed.
         scaled_by = 1.0
