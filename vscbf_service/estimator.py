@@ -61,6 +61,8 @@ def check_measurement(y_px: np.ndarray, depth_m: float, size_px: tuple[int, int]
         raise MeasurementError(
             f"pixel ({y[0]:.1f}, {y[1]:.1f}) is outside the {width}x{height} image", what=what
         )
+    if np.ndim(depth_m) != 0:
+        raise MeasurementError(f"depth must be a scalar, got shape {np.shape(depth_m)}", what=what)
     if not np.isfinite(depth_m) or depth_m <= 0.0:
         raise MeasurementError(f"depth must be finite and > 0 m, got {depth_m}", what=what)
     return y
@@ -136,7 +138,7 @@ class SampleMemory:
         self.S -= np.outer(self.s[j], self.r[j])
 
     def data_term(self, K: np.ndarray) -> np.ndarray:
-        """b = Σ_j Φ_jᵀ K s_j (39,)."""
+        """B = Σ_j Φ_jᵀ K s_j (39,)."""
         return (K @ self.S).ravel()
 
     def condition_number(self) -> float:
@@ -221,12 +223,17 @@ class AdaptiveEstimator:
         measurement, leaving the state unchanged.
         """
         y = check_measurement(y_px, depth_m, self.image_size_px, self.name)
-        if not (np.isfinite(dt_s) and dt_s > 0):
+        if np.ndim(dt_s) != 0 or not (np.isfinite(dt_s) and dt_s > 0):
             raise MeasurementError(f"time step must be finite and > 0 s, got {dt_s}", what=self.name)
-        if servo_term is not None and (servo_term.shape != (N_THETA,) or not np.all(np.isfinite(servo_term))):
-            raise MeasurementError("servo term must be a finite 39-vector", what=self.name)
+        r = np.asarray(r, dtype=float)
+        if r.shape != (N_ROW,) or not np.all(np.isfinite(r)):
+            raise MeasurementError(f"regressor row must be a finite ({N_ROW},) vector", what=self.name)
+        if servo_term is not None:
+            servo_term = np.asarray(servo_term, dtype=float)
+            if servo_term.shape != (N_THETA,) or not np.all(np.isfinite(servo_term)):
+                raise MeasurementError("servo term must be a finite 39-vector", what=self.name)
         s = depth_m * np.array([y[0], y[1], 1.0])
-        accepted = self.memory.offer(np.asarray(r, dtype=float), s)
+        accepted = self.memory.offer(r, s)
         rhs = self.gamma * self.theta + dt_s * self.memory.data_term(self.K)
         if servo_term is not None:
             rhs += dt_s * servo_term
