@@ -19,9 +19,7 @@ def bench_render(n_frames: int = 100, scene: str = "paper") -> dict[str, float]:
     spec = load_scene(scene)
     model = build_model(spec)
     sim = Simulation(spec, model)
-    perception = Perception(
-        spec.object.marker.marker_id, spec.place.marker.marker_id, spec.obstacle_ids
-    )
+    perception = Perception(spec.object.marker.marker_id, spec.place.marker.marker_id, spec.obstacle_ids)
     render_ms, perception_ms = [], []
     sim.speedj([0.05, 0.0, 0.0, 0.0, 0.0, 0.05])
     with RgbdRenderer.for_scene(model, spec) as renderer:

@@ -61,9 +61,7 @@ class ClearanceMonitor:
             lowest = np.inf
             for go in geoms:
                 for gr in self._robot:
-                    d = mujoco.mj_geomDistance(
-                        self.model, data, gr, go, self.distmax_m, self._fromto
-                    )
+                    d = mujoco.mj_geomDistance(self.model, data, gr, go, self.distmax_m, self._fromto)
                     if d < lowest:
                         lowest = d
                     if d < best[0]:

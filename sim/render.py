@@ -31,14 +31,10 @@ from vscbf_service.errors import CameraError
 from vscbf_service.frame import Frame, Intrinsics
 
 
-def camera_intrinsics(
-    model: mujoco.MjModel, camera: str | int, width: int, height: int
-) -> Intrinsics:
+def camera_intrinsics(model: mujoco.MjModel, camera: str | int, width: int, height: int) -> Intrinsics:
     """Intrinsics of a MuJoCo camera rendered at ``width`` x ``height`` [px]."""
     cam_id = (
-        camera
-        if isinstance(camera, int)
-        else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        camera if isinstance(camera, int) else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
     )
     if cam_id < 0 or cam_id >= model.ncam:
         raise CameraError(f"the model has no camera {camera!r}")
@@ -76,9 +72,7 @@ class RgbdRenderer:
             self._gl.make_current()
             self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
         except Exception as error:  # backend errors (EGL, GL) become CameraError
-            raise CameraError(
-                f"cannot create an offscreen GL context (MUJOCO_GL?): {error}"
-            ) from error
+            raise CameraError(f"cannot create an offscreen GL context (MUJOCO_GL?): {error}") from error
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._context)
         self._context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
         self._scene = mujoco.MjvScene(model, maxgeom=2000)

@@ -265,11 +265,7 @@ class _Reader:
         value = data.get(name, default)
         if value is None:
             raise self.error(full, "missing required key")
-        if (
-            isinstance(value, bool)
-            or not isinstance(value, int | float)
-            or not math.isfinite(value)
-        ):
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
             raise self.error(full, f"must be a finite number, got {value!r}")
         if positive and value <= 0:
             raise self.error(full, f"must be > 0, got {value}")
@@ -369,9 +365,7 @@ def scene_from_mapping(data: Mapping[str, Any], *, file: str | Path | None = Non
         depth_range_m=depth_range,  # type: ignore[arg-type]
     )
 
-    rb = r.table(
-        top.get("robot", {}), "robot", ("start_q_rad", "acceleration_rad_s2", "gripper_opening_m")
-    )
+    rb = r.table(top.get("robot", {}), "robot", ("start_q_rad", "acceleration_rad_s2", "gripper_opening_m"))
     dr = RobotSpec()
     robot = RobotSpec(
         start_q_rad=r.vector(rb, "robot", "start_q_rad", 6, dr.start_q_rad),
@@ -388,9 +382,7 @@ def scene_from_mapping(data: Mapping[str, Any], *, file: str | Path | None = Non
     limits = _JOINT_LIMITS_RAD
     for i, (q, (lo, hi)) in enumerate(zip(robot.start_q_rad, limits, strict=True)):
         if not lo <= q <= hi:
-            raise r.error(
-                f"robot.start_q_rad[{i}]", f"{q} is outside the joint range [{lo:.4f}, {hi:.4f}]"
-            )
+            raise r.error(f"robot.start_q_rad[{i}]", f"{q} is outside the joint range [{lo:.4f}, {hi:.4f}]")
 
     o = r.table(
         top["object"],
@@ -619,9 +611,7 @@ def marker_image(marker_id: int, cell_px: int = 24) -> np.ndarray:
     """Draw a 36h11 tag with a one-cell white quiet zone, grey uint8 (10 cells a side)."""
     dictionary = cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARY)
     tag = cv2.aruco.generateImageMarker(dictionary, marker_id, _TAG_CELLS * cell_px, borderBits=1)
-    return cv2.copyMakeBorder(
-        tag, cell_px, cell_px, cell_px, cell_px, cv2.BORDER_CONSTANT, value=255
-    )
+    return cv2.copyMakeBorder(tag, cell_px, cell_px, cell_px, cell_px, cv2.BORDER_CONSTANT, value=255)
 
 
 def marker_texture(marker_id: int, directory: Path | None = None) -> Path:
@@ -643,9 +633,7 @@ def build_mjcf(scene: SceneSpec, *, texture_dir: Path | None = None) -> str:
     """Build the scene's MJCF as text (meshes and textures referenced by absolute path)."""
     root = ET.Element("mujoco", model=f"vscbf_{scene.name}")
     ET.SubElement(root, "compiler", angle="radian", autolimits="true", meshdir=str(_mesh_dir()))
-    ET.SubElement(
-        root, "option", timestep="0.002", integrator="implicitfast", cone="elliptic", impratio="10"
-    )
+    ET.SubElement(root, "option", timestep="0.002", integrator="implicitfast", cone="elliptic", impratio="10")
     visual = ET.SubElement(root, "visual")
     ET.SubElement(
         visual,
@@ -765,9 +753,7 @@ def _add_arm(world: ET.Element, scene: SceneSpec) -> None:
     )
     _geom(body, "visual", type="mesh", mesh="base", material="ur_grey")
     for i, (name, joint, xyz, rpy, axis, (lo, hi), mass, com, inertia, mesh) in enumerate(_LINKS):
-        body = ET.SubElement(
-            body, "body", name=name, pos=_fmt(xyz), quat=_rpy_quat(rpy), gravcomp="1"
-        )
+        body = ET.SubElement(body, "body", name=name, pos=_fmt(xyz), quat=_rpy_quat(rpy), gravcomp="1")
         ET.SubElement(body, "inertial", pos=_fmt(com), mass=str(mass), diaginertia=_fmt(inertia))
         ET.SubElement(
             body,
@@ -940,13 +926,8 @@ def _add_place(world: ET.Element, scene: SceneSpec) -> None:
 
 def _add_obstacle(world: ET.Element, o: ObstacleSpec, table_z: float) -> None:
     h = o.height_m
-    body = ET.SubElement(
-        world, "body", name=o.name, pos=_fmt((*o.xy_m, table_z)), quat=_yaw_quat(o.yaw_rad)
-    )
-    if o.shape == "box":
-        size = f"{o.size_m[0] / 2} {o.size_m[1] / 2} {h / 2}"
-    else:
-        size = f"{o.size_m[0]} {h / 2}"
+    body = ET.SubElement(world, "body", name=o.name, pos=_fmt((*o.xy_m, table_z)), quat=_yaw_quat(o.yaw_rad))
+    size = f"{o.size_m[0] / 2} {o.size_m[1] / 2} {h / 2}" if o.shape == "box" else f"{o.size_m[0]} {h / 2}"
     _geom(
         body,
         "collision",
@@ -1013,9 +994,7 @@ class Simulation:
         self._dadr = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
         self._arm_act = np.array([m.actuator(j.removesuffix("_joint")).id for j in ARM_JOINTS])
         self._finger_act = np.array([m.actuator(f"finger_{s}").id for s in ("left", "right")])
-        self._finger_q = np.array(
-            [m.jnt_qposadr[m.joint(f"finger_{s}_joint").id] for s in ("left", "right")]
-        )
+        self._finger_q = np.array([m.jnt_qposadr[m.joint(f"finger_{s}_joint").id] for s in ("left", "right")])
         self._tool0 = m.body("tool0").id
         self.reset()
 

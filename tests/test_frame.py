@@ -57,10 +57,14 @@ def test_project_deproject_round_trip():
     assert np.allclose(K.deproject(uv, pts[:, 2]), pts)
     bc = Intrinsics(640, 480, 615.0, 615.0, 319.5, 239.5, DistortionModel.BROWN_CONRADY, (0.0,) * 5)
     assert np.allclose(bc.project(pts), uv)
-    distorted = Intrinsics(640, 480, 615.0, 615.0, 319.5, 239.5, DistortionModel.BROWN_CONRADY, (0.1, 0, 0, 0, 0))
+    distorted = Intrinsics(
+        640, 480, 615.0, 615.0, 319.5, 239.5, DistortionModel.BROWN_CONRADY, (0.1, 0, 0, 0, 0)
+    )
     assert not np.allclose(distorted.project(pts[:1]), uv[:1])
     with pytest.raises(CameraError):
-        Intrinsics(640, 480, 615.0, 615.0, 319.5, 239.5, DistortionModel.KANNALA_BRANDT4, (0.1, 0, 0, 0, 0)).project(pts)
+        Intrinsics(
+            640, 480, 615.0, 615.0, 319.5, 239.5, DistortionModel.KANNALA_BRANDT4, (0.1, 0, 0, 0, 0)
+        ).project(pts)
 
 
 def test_depth_from_raw_marks_zero_invalid():

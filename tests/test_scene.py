@@ -10,7 +10,15 @@ import pinocchio as pin
 import pytest
 
 from sim.clearance import ClearanceMonitor
-from sim.scene import ARM_JOINTS, Simulation, build_mjcf, build_model, load_scene, scene_from_mapping, scenes_dir
+from sim.scene import (
+    ARM_JOINTS,
+    Simulation,
+    build_mjcf,
+    build_model,
+    load_scene,
+    scene_from_mapping,
+    scenes_dir,
+)
 from vscbf_service.errors import ConfigError
 from vscbf_service.kinematics import UR3Kinematics
 
@@ -93,7 +101,9 @@ def test_paper_scene_compiles(scene, model):
     for name in ("tool0", "gripper", "camera", "object", "place", *(o.name for o in scene.obstacles)):
         assert model.body(name).id >= 0
     assert model.nu == 8 and model.ncam == 1
-    for joint, lo in zip(ARM_JOINTS, (-2 * np.pi, -2 * np.pi, -np.pi, -2 * np.pi, -2 * np.pi, -2 * np.pi), strict=True):
+    for joint, lo in zip(
+        ARM_JOINTS, (-2 * np.pi, -2 * np.pi, -np.pi, -2 * np.pi, -2 * np.pi, -2 * np.pi), strict=True
+    ):
         assert model.jnt_range[model.joint(joint).id][0] == pytest.approx(lo)
 
 
@@ -172,5 +182,7 @@ def test_clearance_is_mj_geom_distance(scene, model, kin):
     assert clearance.min_m == pytest.approx(min(clearance.per_obstacle_m))
     assert clearance.robot_geom.startswith("finger") and clearance.obstacle_geom == f"{obstacle.name}_geom"
     # a point pair that lies on the two geoms
-    assert np.linalg.norm(clearance.fromto_m[1] - clearance.fromto_m[0]) == pytest.approx(clearance.min_m, abs=1e-6)
+    assert np.linalg.norm(clearance.fromto_m[1] - clearance.fromto_m[0]) == pytest.approx(
+        clearance.min_m, abs=1e-6
+    )
     assert mujoco.mj_geomDistance is not None

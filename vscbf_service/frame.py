@@ -57,9 +57,7 @@ class Intrinsics:
 
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0:
-            raise CameraError(
-                f"intrinsics: image size must be positive, got {self.width}x{self.height}"
-            )
+            raise CameraError(f"intrinsics: image size must be positive, got {self.width}x{self.height}")
         for name in ("fx", "fy"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -111,9 +109,7 @@ class Intrinsics:
             raise CameraError(f"intrinsics: deprojecting with {self.model} is not supported")
         uv = np.atleast_2d(np.asarray(pixels, dtype=float))
         z = np.asarray(depth_m, dtype=float).reshape(-1)
-        return np.stack(
-            [(uv[:, 0] - self.ppx) / self.fx * z, (uv[:, 1] - self.ppy) / self.fy * z, z], axis=1
-        )
+        return np.stack([(uv[:, 0] - self.ppx) / self.fx * z, (uv[:, 1] - self.ppy) / self.fy * z, z], axis=1)
 
 
 @dataclass(frozen=True)
@@ -144,9 +140,7 @@ class Frame:
                 f"frame: depth {self.depth_m.shape} is not aligned to colour {self.color.shape[:2]}"
             )
         if not (math.isfinite(self.depth_scale_m) and self.depth_scale_m > 0):
-            raise CameraError(
-                f"frame: depth_scale_m must be finite and > 0, got {self.depth_scale_m}"
-            )
+            raise CameraError(f"frame: depth_scale_m must be finite and > 0, got {self.depth_scale_m}")
         for name in ("device_timestamp_s", "host_timestamp_s"):
             if not math.isfinite(getattr(self, name)):
                 raise CameraError(f"frame: {name} must be finite, got {getattr(self, name)}")
@@ -173,12 +167,7 @@ class Frame:
 
 def check_color(color: np.ndarray, intrinsics: Intrinsics) -> None:
     """Refuse a colour image that is not (h, w, 3) uint8 matching ``intrinsics``."""
-    if (
-        not isinstance(color, np.ndarray)
-        or color.dtype != np.uint8
-        or color.ndim != 3
-        or color.shape[2] != 3
-    ):
+    if not isinstance(color, np.ndarray) or color.dtype != np.uint8 or color.ndim != 3 or color.shape[2] != 3:
         raise CameraError(
             f"frame: colour must be an (h, w, 3) uint8 RGB array, got "
             f"{getattr(color, 'dtype', type(color).__name__)} {getattr(color, 'shape', '')}"
@@ -209,9 +198,7 @@ def check_depth(depth_m: np.ndarray, intrinsics: Intrinsics) -> None:
     with np.errstate(invalid="ignore"):
         bad = np.count_nonzero(depth_m <= 0) + np.count_nonzero(np.isinf(depth_m))
     if bad:
-        raise CameraError(
-            f"frame: depth has {bad} pixels <= 0 or infinite (invalid pixels must be NaN)"
-        )
+        raise CameraError(f"frame: depth has {bad} pixels <= 0 or infinite (invalid pixels must be NaN)")
 
 
 def depth_from_raw(raw: np.ndarray, depth_scale_m: float) -> np.ndarray:

@@ -64,8 +64,10 @@ class RegionSource(Enum):
 class PerceptionConfig:
     """Tuning of perception (pixel sizes [px], depths [m])."""
 
-    #: a marker corner closer than this to the image border makes it PARTLY_VISIBLE [px]
-    border_px: float = 3.0
+    #: a marker corner closer than this to the image border makes it PARTLY_VISIBLE [px].
+    #: A marker actually cut by the border is not detected at all (OpenCV rejects
+    #: candidates within 3 px of it), so it is LOST; one that hugs the border is flagged.
+    border_px: float = 5.0
     #: the marker interior used for depth: the quad shrunk about its centre by this factor
     interior_scale: float = 0.8
     #: a depth needs at least this fraction of the interior pixels valid
@@ -201,9 +203,7 @@ def _diagonal_centre(c: np.ndarray) -> np.ndarray:
     return np.asarray(p + t * r)
 
 
-def detect_markers(
-    frame: Frame, border_px: float = PerceptionConfig.border_px
-) -> list[MarkerDetection]:
+def detect_markers(frame: Frame, border_px: float = PerceptionConfig.border_px) -> list[MarkerDetection]:
     """All 36h11 markers in the frame's colour image, by increasing id."""
     gray = cv2.cvtColor(np.asarray(frame.color), cv2.COLOR_RGB2GRAY)
     corners, ids, _ = _detector().detectMarkers(gray)
@@ -227,7 +227,7 @@ def detect_markers(
 
 
 def _quad_mask(quad: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, int, int]:
-    """Rasterise the quad: a boolean mask of its pixels in its bounding box, and the box's corner (u0, v0)."""
+    """Rasterise the quad: a boolean mask over its bounding box and the box's corner (u0, v0)."""
     h, w = shape
     u0 = max(math.floor(quad[:, 0].min()), 0)
     v0 = max(math.floor(quad[:, 1].min()), 0)
@@ -269,9 +269,7 @@ def feature_point(
 # --------------------------------------------------------------------------- obstacles
 
 
-def fit_support_plane(
-    frame: Frame, config: PerceptionConfig | None = None
-) -> InverseDepthPlane | None:
+def fit_support_plane(frame: Frame, config: PerceptionConfig | None = None) -> InverseDepthPlane | None:
     """Find the dominant plane (the table) in inverse depth, by RANSAC on a pixel grid, or None.
 
     Deterministic (fixed seed). None when no plane holds ``plane_min_inlier_fraction``
@@ -371,10 +369,7 @@ def obstacle_observation(
         (cu, cv), radius = cv2.minEnclosingCircle(pts)
         radius += cfg.radius_margin_px + s * math.sqrt(2.0)
         touches = bool(
-            gv_idx.min() == 0
-            or gu_idx.min() == 0
-            or gv_idx.max() * s >= h - s
-            or gu_idx.max() * s >= w - s
+            gv_idx.min() == 0 or gu_idx.min() == 0 or gv_idx.max() * s >= h - s or gu_idx.max() * s >= w - s
         )
         source = RegionSource.DEPTH
         n_px = int(gv_idx.size * s * s)
@@ -386,19 +381,14 @@ def obstacle_observation(
         sub = depth[v0:v1, u0:u1][full]
     else:
         cu, cv = (float(x) for x in detection.centre)
-        radius = (
-            cfg.marker_radius_scale * PLATE_TO_TAG * detection.circumradius_px
-            + cfg.radius_margin_px
-        )
+        radius = cfg.marker_radius_scale * PLATE_TO_TAG * detection.circumradius_px + cfg.radius_margin_px
         r = math.ceil(radius)
         v0, v1 = max(int(cv) - r, 0), min(int(cv) + r + 1, h)
         u0, u1 = max(int(cu) - r, 0), min(int(cu) + r + 1, w)
         vv, uu = np.mgrid[v0:v1, u0:u1]
         disc = (uu - cu) ** 2 + (vv - cv) ** 2 <= radius**2
         sub = depth[v0:v1, u0:u1][disc]
-        touches = bool(
-            cu - radius < 0 or cv - radius < 0 or cu + radius > w - 1 or cv + radius > h - 1
-        )
+        touches = bool(cu - radius < 0 or cv - radius < 0 or cu + radius > w - 1 or cv + radius > h - 1)
         source = RegionSource.MARKER
         n_px = int(disc.sum())
     valid = sub[np.isfinite(sub)]
@@ -482,9 +472,7 @@ class Perception:
             plane,
         )
 
-    def _point(
-        self, frame: Frame, by_id: dict[int, MarkerDetection], marker_id: int
-    ) -> PointResult:
+    def _point(self, frame: Frame, by_id: dict[int, MarkerDetection], marker_id: int) -> PointResult:
         det = by_id.get(marker_id)
         if det is None:
             return PointResult(marker_id, Outcome.LOST)
@@ -496,6 +484,4 @@ class Perception:
         )
         if isinstance(obs, Outcome):
             return PointResult(marker_id, obs, det)
-        return PointResult(
-            marker_id, Outcome.OK if det.fully_visible else Outcome.PARTLY_VISIBLE, det, obs
-        )
+        return PointResult(marker_id, Outcome.OK if det.fully_visible else Outcome.PARTLY_VISIBLE, det, obs)

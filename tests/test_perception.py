@@ -1,0 +1,175 @@
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from sim.render import RgbdRenderer
+from sim.scene import Simulation, build_model, load_scene, marker_image
+from vscbf_service.frame import Frame, Intrinsics
+from vscbf_service.kinematics import UR3Kinematics
+from vscbf_service.perception import (
+    Outcome,
+    Perception,
+    PerceptionConfig,
+    RegionSource,
+    detect_markers,
+    feature_point,
+    fit_support_plane,
+    obstacle_observation,
+)
+
+K = Intrinsics(640, 480, 615.0, 615.0, 319.5, 239.5)
+CELL = 8  # px per tag cell: the black square is 64 px
+
+
+def synthetic(markers, depth=None):
+    """Grey canvas with 36h11 markers whose black square's top-left pixel is at (u0, v0)."""
+    color = np.full((480, 640, 3), 170, np.uint8)
+    for marker_id, (u0, v0) in markers.items():
+        tag = marker_image(marker_id, CELL)  # 10 cells with the quiet zone
+        n = tag.shape[0]
+        ys, xs = slice(max(v0 - CELL, 0), v0 - CELL + n), slice(max(u0 - CELL, 0), u0 - CELL + n)
+        crop = tag[ys.start - (v0 - CELL) :, xs.start - (u0 - CELL) :]
+        h, w = color[ys, xs].shape[:2]
+        color[ys, xs] = crop[:h, :w, None]
+    if depth is None:
+        depth = np.full((480, 640), 0.5, np.float32)
+    return Frame(color, depth, K, K, 1.0, 0.0, 0.0, 7)
+
+
+def square_centre(u0, v0):
+    side = 8 * CELL
+    return np.array([u0 + side / 2 - 0.5, v0 + side / 2 - 0.5])
+
+
+def test_ids_and_centres_are_found():
+    pos = {0: (100, 100), 5: (400, 250), 17: (250, 330)}
+    detections = detect_markers(synthetic(pos))
+    assert [d.marker_id for d in detections] == [0, 5, 17]
+    for d in detections:
+        assert d.fully_visible
+        assert np.linalg.norm(d.centre - square_centre(*pos[d.marker_id])) < 0.3
+        assert d.corners.shape == (4, 2)
+
+
+def test_depth_is_robust_to_holes_and_outliers():
+    depth = np.full((480, 640), 0.5, np.float32)
+    rng = np.random.default_rng(1)
+    patch = depth[200:264, 300:364]
+    patch[rng.random(patch.shape) < 0.4] = np.nan
+    patch[rng.random(patch.shape) < 0.1] = 3.0
+    frame = synthetic({3: (300, 200)}, depth)
+    (det,) = detect_markers(frame)
+    obs = feature_point(frame, det)
+    assert not isinstance(obs, Outcome)
+    assert obs.depth_m == pytest.approx(0.5, abs=1e-6)
+    assert obs.n_valid_depth > 0.4 * 0.64 * 64 * 64
+
+
+def test_missing_depth_partly_visible_and_lost_are_outcomes():
+    depth = np.full((480, 640), 0.5, np.float32)
+    depth[190:280, 290:380] = np.nan  # no depth on the target
+    frame = synthetic({0: (300, 200), 1: (4, 150)}, depth)
+    result = Perception(0, 1, (2, 3))(frame)
+    assert result.target.outcome is Outcome.MISSING_DEPTH and result.target.observation is None
+    assert result.target.detection is not None
+    assert result.place.outcome is Outcome.PARTLY_VISIBLE  # 4 px from the left border
+    assert result.place.observation is not None
+    assert [o.outcome for o in result.obstacles] == [Outcome.LOST, Outcome.LOST]
+    assert result.visible_obstacles() == ()
+    assert result.frame_number == 7
+
+
+def test_obstacle_on_a_tilted_table():
+    # table: 1/z affine in (u, v); a box standing 10 cm proud of it around the marker
+    v, u = np.mgrid[0:480, 0:640].astype(np.float32)
+    table = 1.0 / (2.0 + 0.0004 * u + 0.0002 * v)
+    depth = table.astype(np.float32).copy()
+    box = (u > 260) & (u < 400) & (v > 180) & (v < 300)
+    depth[box] = (table[box] - 0.10).astype(np.float32)
+    depth[box & (u < 290)] -= 0.02  # a nearer edge
+    depth[::7, ::5] = np.nan  # sensor holes
+    frame = synthetic({4: (300, 210)}, depth)
+    plane = fit_support_plane(frame)
+    assert plane is not None and plane.inlier_fraction > 0.7
+    (det,) = detect_markers(frame)
+    obs = obstacle_observation(frame, det, plane=plane)
+    assert not isinstance(obs, Outcome)
+    assert obs.source is RegionSource.DEPTH
+    corners = np.array([[261, 181], [399, 181], [261, 299], [399, 299]], float)
+    assert np.linalg.norm(corners - obs.y_px, axis=1).max() <= obs.r_px
+    assert obs.r_px < 1.2 * np.linalg.norm([70, 60]) + 12
+    assert obs.z_min_m == pytest.approx(np.nanmin(depth[box]), abs=1e-6)
+    assert not obs.touches_border
+
+
+def test_obstacle_without_a_plane_falls_back_to_the_marker():
+    frame = synthetic({4: (300, 210)})  # fronto-parallel 0.5 m: the plane is everything
+    (det,) = detect_markers(frame)
+    obs = obstacle_observation(frame, det, plane=None, config=PerceptionConfig(plane_min_inlier_fraction=1.1))
+    assert not isinstance(obs, Outcome)
+    assert obs.source is RegionSource.MARKER
+    assert obs.r_px >= 2.0 * 1.25 * det.circumradius_px
+
+
+# --------------------------------------------------------------------------- rendered
+
+
+def _ik_down(kin, p):
+    home = np.array([0, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0])
+    R0, p0 = kin.flange_pose(home)
+    yaw = np.arctan2(p[1], p[0]) - np.arctan2(p0[1], p0[0])
+    q = home.copy()
+    q[0] += yaw
+    target = pin.SE3(
+        np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]) @ R0, p
+    )
+    for _ in range(200):
+        st = kin.state(q)
+        err = pin.log6(pin.SE3(st.R, st.xi).inverse() * target).vector
+        dq = st.J_local.T @ np.linalg.solve(st.J_local @ st.J_local.T + 1e-4 * np.eye(6), err)
+        q += dq * min(1.0, 0.2 / max(np.linalg.norm(dq), 1e-12))
+    return q
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    scene = load_scene("paper")
+    model = build_model(scene)
+    sim = Simulation(scene, model)
+    sim.reset(_ik_down(UR3Kinematics(), np.array([0.0, -0.30, 0.42])))
+    with RgbdRenderer.for_scene(model, scene) as renderer:
+        frame = renderer.render(sim.data)
+    seg = mujoco.Renderer(model, 480, 640)
+    seg.enable_segmentation_rendering()
+    seg.update_scene(sim.data, camera="d435i")
+    ids = seg.render()
+    seg.close()
+    return scene, model, frame, ids
+
+
+def test_rendered_obstacles_are_over_approximated(rendered):
+    scene, model, frame, seg = rendered
+    perception = Perception(scene.object.marker.marker_id, scene.place.marker.marker_id, scene.obstacle_ids)
+    result = perception(frame)
+    seen = [o for o in result.obstacles if o.observation is not None]
+    assert len(seen) >= 2
+    geom_body = model.geom_bodyid
+    for o in seen:
+        obs = o.observation
+        spec = next(s for s in scene.obstacles if s.marker.marker_id == o.marker_id)
+        body = model.body(spec.name).id
+        is_geom = seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM
+        mask = is_geom & (geom_body[np.clip(seg[..., 0], 0, None)] == body)
+        vv, uu = np.nonzero(mask)
+        assert vv.size > 500
+        extent = np.hypot(uu - obs.y_px[0], vv - obs.y_px[1]).max()
+        assert extent <= obs.r_px, (spec.name, extent, obs.r_px)
+        assert obs.r_px < extent + 25  # not absurdly conservative
+        true_min = np.nanmin(np.where(mask, frame.depth_m, np.nan))
+        assert obs.z_min_m <= true_min + 1e-6
+        assert obs.z_min_m > true_min - 0.01
