@@ -55,7 +55,8 @@ def excitation_velocity(t_s: float, amplitude_rad: float, period_s: float) -> np
 def excitation_offset(t_s: float, amplitude_rad: float, period_s: float) -> np.ndarray:
     """Joint offsets [rad] of the excitation from its start pose (integral of the above)."""
     w = 2 * math.pi * _EXCITATION_CYCLES / period_s
-    return amplitude_rad / _EXCITATION_CYCLES * (np.sin(w * t_s + _EXCITATION_PHASE) - np.sin(_EXCITATION_PHASE))
+    a = amplitude_rad / _EXCITATION_CYCLES
+    return a * (np.sin(w * t_s + _EXCITATION_PHASE) - np.sin(_EXCITATION_PHASE))
 
 
 def excitation_command(
@@ -180,7 +181,7 @@ def run_kinematic(
     run = KinematicRun(cfg.filter.mode, names)
     q = scenario.q0.astype(float).copy()
     theta_true = cm.theta_from_physical(scenario.camera, scenario.target_m)
-    n_cycles = int(round(max_time_s / dt))
+    n_cycles = round(max_time_s / dt)
     settled = 0
     for k in range(n_cycles):
         t = k * dt
@@ -266,7 +267,9 @@ def place_obstacles_on_path(
     return dataclasses.replace(scenario, obstacles=tuple(obstacles))
 
 
-def default_scenario(cfg: VscbfConfig, seed: int | None = 0, *, with_obstacles: bool = True) -> KinematicScenario:
+def default_scenario(
+    cfg: VscbfConfig, seed: int | None = 0, *, with_obstacles: bool = True
+) -> KinematicScenario:
     """The kinematic proof's scenario: a miscalibrated camera (seeded), grasp-like goal.
 
     ``seed=None`` uses the nominal camera as the truth.

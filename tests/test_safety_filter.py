@@ -36,7 +36,9 @@ def make_filter(setup, **changes):
 def rows_for(n, box, depth=0.12):
     mid = 0.5 * (box.lo + box.hi)
     return [
-        ObstacleRow(f"o{i}", ObstacleMeasurement(np.array([300.0 + 25 * i, 300.0]), 40.0, depth + 0.01 * i), mid)
+        ObstacleRow(
+            f"o{i}", ObstacleMeasurement(np.array([300.0 + 25 * i, 300.0]), 40.0, depth + 0.01 * i), mid
+        )
         for i in range(n)
     ]
 
@@ -174,7 +176,7 @@ def test_one_problem_is_reused(setup, monkeypatch):
 
 def test_truth_keeps_h_nonnegative_in_discrete_time(setup):
     """Sampled-data check: with a true camera from the box, h stays >= 0 over a step."""
-    cfg, kin, box, _ = setup
+    cfg, kin, _, _ = setup
     sf = make_filter(setup)
     rng = np.random.default_rng(11)
     cam = sample_camera(cfg.camera.bounds, rng)

@@ -30,7 +30,7 @@ def _cvxpy_solve(sf: SafetyFilter, u_nom: np.ndarray, P: np.ndarray, rows: Any) 
     import cvxpy as cp
 
     t0 = time.perf_counter()
-    h, exact_lin, beta, mode_lin, mode_rhs = sf.constraint_data(P, rows)
+    _, _, beta, mode_lin, mode_rhs = sf.constraint_data(P, rows)
     n = sf.n
     u = cp.Variable(n)
     tau = cp.Variable(beta.shape[1])
@@ -84,8 +84,11 @@ def bench_control(
         captured: dict[str, Any] = {}
         original = sf.solve
 
-        def capture(u_nom: np.ndarray, P: np.ndarray, rows: Any, _orig: Any = original) -> FilterResult:
-            captured["args"] = (u_nom.copy(), P.copy(), list(rows))
+        def capture(
+            u_nom: np.ndarray, P: np.ndarray, rows: Any,
+            _orig: Any = original, _store: dict[str, Any] = captured,
+        ) -> FilterResult:
+            _store["args"] = (u_nom.copy(), P.copy(), list(rows))
             return _orig(u_nom, P, rows)
 
         sf.solve = capture  # type: ignore[method-assign]

@@ -172,7 +172,9 @@ def Y(P: np.ndarray, qdot: np.ndarray, y_px: np.ndarray) -> np.ndarray:
     return Yz[:2] - np.outer(y_px, Yz[2])
 
 
-def project(camera: CameraTruth, flange: FlangeState, point_m: np.ndarray) -> tuple[np.ndarray, float]:
+def project(
+    camera: CameraTruth, flange: FlangeState, point_m: np.ndarray
+) -> tuple[np.ndarray, float]:
     """The true projection (5)–(6): pixel y [px] and metric depth ᶜz [m] of ᵇx."""
     c = flange.R.T @ (point_m - flange.xi)
     R_c, t_c = camera.extrinsic
@@ -213,7 +215,8 @@ def theta_box(bounds: CameraBoundsConfig, point_box_m: Intervals) -> IntervalArr
     lo, hi = [], []
     for k in range(3):
         Om_k = Omega[k]
-        outer = IntervalArray(Om_k.lo[:, None], Om_k.hi[:, None]) * IntervalArray(x.lo[None, :], x.hi[None, :])
+        column = IntervalArray(Om_k.lo[:, None], Om_k.hi[:, None])
+        outer = column * IntervalArray(x.lo[None, :], x.hi[None, :])
         lo.append(np.concatenate([outer.lo.ravel(), Om_k.lo, chi.lo[k : k + 1]]))
         hi.append(np.concatenate([outer.hi.ravel(), Om_k.hi, chi.hi[k : k + 1]]))
     return IntervalArray(np.concatenate(lo), np.concatenate(hi))

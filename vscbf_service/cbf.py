@@ -57,7 +57,9 @@ class ObstacleMeasurement:
         if c.shape != (2,) or not np.all(np.isfinite(c)):
             raise MeasurementError(f"obstacle centre must be a finite (2,) pixel, got {c}", what=what)
         if not np.isfinite(self.radius_px) or self.radius_px < 0:
-            raise MeasurementError(f"obstacle radius must be finite and >= 0 px, got {self.radius_px}", what=what)
+            raise MeasurementError(
+                f"obstacle radius must be finite and >= 0 px, got {self.radius_px}", what=what
+            )
         for name, z in (("min_depth_m", self.min_depth_m), ("center_depth_m", self.point_depth_m)):
             if not np.isfinite(z) or z <= 0:
                 raise MeasurementError(f"{name} must be finite and > 0 m, got {z}", what=what)
@@ -65,13 +67,13 @@ class ObstacleMeasurement:
 
 
 def barrier(meas: ObstacleMeasurement, y_xi_px: np.ndarray, lam: float, d_s_m: float) -> float:
-    """h = λ (‖y_O − y_ξ‖² − r_O²) + (ᶜz_O − d_s) [m]."""
+    """H = λ (‖y_O − y_ξ‖² − r_O²) + (ᶜz_O − d_s) [m]."""
     d = np.asarray(meas.center_px) - y_xi_px
     return float(lam * (d @ d - meas.radius_px**2) + (meas.min_depth_m - d_s_m))
 
 
 def rate_coefficients(meas: ObstacleMeasurement, y_xi_px: np.ndarray, lam: float) -> np.ndarray:
-    """c (3,): ḣ = Σ_b c_b θ_bᵀ P u (see the module docstring)."""
+    """C (3,): ḣ = Σ_b c_b θ_bᵀ P u (see the module docstring)."""
     y = np.asarray(meas.center_px, dtype=float)
     d = y - y_xi_px
     k = 2.0 * lam / meas.point_depth_m
@@ -94,6 +96,6 @@ def robust_weights(c: np.ndarray, half_width: np.ndarray) -> np.ndarray:
 
 
 def worst_case_rate(c: np.ndarray, P: np.ndarray, lo: np.ndarray, hi: np.ndarray, u: np.ndarray) -> float:
-    """min over θ in [lo, hi] of ḣ = w(u)ᵀ θ, evaluated directly (for checks)."""
+    """Min over θ in [lo, hi] of ḣ = w(u)ᵀ θ, evaluated directly (for checks)."""
     w = W_matrix(c, P) @ u
     return float(np.sum(np.minimum(lo * w, hi * w)))

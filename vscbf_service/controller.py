@@ -20,7 +20,9 @@ def limit_speed(u: np.ndarray, limits_rad_s: np.ndarray) -> tuple[np.ndarray, fl
     return u / ratio, 1.0 / ratio
 
 
-def nominal_control(A_hat: np.ndarray, B: np.ndarray, dy_px: np.ndarray, limits_rad_s: np.ndarray) -> np.ndarray:
+def nominal_control(
+    A_hat: np.ndarray, B: np.ndarray, dy_px: np.ndarray, limits_rad_s: np.ndarray
+) -> np.ndarray:
     """û = −Âᵀ B Δy [rad/s], within the speed limits (27a)."""
     u, _ = limit_speed(-A_hat.T @ (B @ dy_px), limits_rad_s)
     return u
@@ -29,7 +31,7 @@ def nominal_control(A_hat: np.ndarray, B: np.ndarray, dy_px: np.ndarray, limits_
 def servo_term(
     P: np.ndarray, qdot: np.ndarray, y_px: np.ndarray, B: np.ndarray, dy_px: np.ndarray, depth_m: float
 ) -> np.ndarray:
-    """g = (1/ᶜz) Yᵀ(q, q̇, y) B Δy (39,), the first term of (27b) before Γ⁻¹.
+    """G = (1/ᶜz) Yᵀ(q, q̇, y) B Δy (39,), the first term of (27b) before Γ⁻¹.
 
     With w = B Δy and ρ = P q̇: Yᵀ w = [w_1 ρ, w_2 ρ, −(u w_1 + v w_2) ρ].
     """

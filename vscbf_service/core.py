@@ -17,7 +17,12 @@ from vscbf_service.cbf import ObstacleMeasurement
 from vscbf_service.config import VscbfConfig, gain_matrix
 from vscbf_service.controller import limit_speed, servo_term
 from vscbf_service.errors import MeasurementError
-from vscbf_service.estimator import AdaptiveEstimator, EstimatorStatus, check_measurement, gamma_diagonal
+from vscbf_service.estimator import (
+    AdaptiveEstimator,
+    EstimatorStatus,
+    check_measurement,
+    gamma_diagonal,
+)
 from vscbf_service.intervals import IntervalArray
 from vscbf_service.kinematics import FlangeState, UR3Kinematics
 from vscbf_service.safety_filter import ConstraintReport, FilterResult, ObstacleRow, SafetyFilter

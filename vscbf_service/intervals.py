@@ -46,8 +46,8 @@ class IntervalArray:
         """Whether every element of ``x`` lies in its interval (within ``tol``)."""
         return bool(np.all(x >= self.lo - tol) and np.all(x <= self.hi + tol))
 
-    def __getitem__(self, index: object) -> IntervalArray:
-        return IntervalArray(self.lo[index], self.hi[index])  # type: ignore[index]
+    def __getitem__(self, index: int | slice | tuple[int | slice, ...]) -> IntervalArray:
+        return IntervalArray(np.asarray(self.lo[index]), np.asarray(self.hi[index]))
 
     def __add__(self, other: IntervalArray) -> IntervalArray:
         return IntervalArray(self.lo + other.lo, self.hi + other.hi)

@@ -306,7 +306,7 @@ class SafetyFilter:
     def _exact_margins(
         self, u: np.ndarray, h: np.ndarray, exact_lin: np.ndarray, beta: np.ndarray, P12: np.ndarray
     ) -> np.ndarray:
-        """min over the box of ḣ, plus γ h, per row [m/s]."""
+        """Min over the box of ḣ, plus γ h, per row [m/s]."""
         return exact_lin @ u - beta @ np.abs(P12 @ u) + self.cfg.gamma_per_s * h
 
     def _report(
