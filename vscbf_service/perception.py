@@ -81,8 +81,8 @@ class PerceptionConfig:
     #: grid spacing of the depth segmentation [px]
     segmentation_stride: int = 2
     #: grid spacing and rounds of the support plane's RANSAC
-    plane_stride: int = 8
-    plane_iterations: int = 48
+    plane_stride: int = 12
+    plane_iterations: int = 32
     #: RANSAC inlier tolerance [m] and the inlier share a plane needs
     plane_tolerance_m: float = 0.004
     plane_min_inlier_fraction: float = 0.25
