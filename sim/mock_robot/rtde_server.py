@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import select
 import socket
 import threading
@@ -105,7 +106,7 @@ class RTDEServer(ThreadedTCPServer):
                 self._drop(session, "not reading its data (send buffer full)")
                 return
             session.send(packet)
-        except OSError as error:
+        except (OSError, ValueError) as error:  # ValueError: closed by its handler meanwhile
             self._drop(session, f"send failed: {error}")
 
     def _drop(self, session: _Session, reason: str) -> None:
@@ -257,12 +258,10 @@ class RTDEServer(ThreadedTCPServer):
 
     def _start(self, session: _Session) -> None:
         accepted = bool(session.outputs or session.inputs)
-        with self.controller.lock:
-            now = self.controller.time_s
         with session.send_lock:
             # the reply goes out before any data package: streaming starts after it
             session.sock.sendall(protocol.encode_accepted(PacketType.START, accepted))
             if accepted:
                 for out in session.outputs.values():
-                    out.next_s = now
+                    out.next_s = -math.inf  # the first tick sends; the period counts from it
                 session.started = True

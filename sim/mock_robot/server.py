@@ -165,7 +165,12 @@ class MockRobot:
         period = self.controller.period_s
         next_s = time.perf_counter()
         while not self._stop.is_set():
-            self._tick()
+            try:
+                self._tick()
+            except Exception:
+                # the motion loop must not die: log, halt the arm, keep serving
+                _log.exception("mock robot tick failed; halting the arm")
+                self.backend.halt()
             next_s += period
             delay = next_s - time.perf_counter()
             if delay > 0:
