@@ -17,7 +17,8 @@ def limit_speed(u: np.ndarray, limits_rad_s: np.ndarray) -> tuple[np.ndarray, fl
         return np.zeros_like(u), 0.0
     if ratio <= 1.0:
         return u, 1.0
-    return u / ratio, 1.0 / ratio
+    # u / ratio can overshoot the binding limit by an ulp; clipping removes only that
+    return np.clip(u / ratio, -limits_rad_s, limits_rad_s), 1.0 / ratio
 
 
 def nominal_control(
