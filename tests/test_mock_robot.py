@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import socket
 import struct
@@ -266,7 +267,7 @@ def test_streams_at_the_requested_rate_to_several_clients(robot):
             # loose wall-clock bound (the first client's backlog included); the
             # controller clock, though, must step by exactly one period
             assert 0.5 * hz * window_s < len(got) < 1.5 * hz * window_s + 10
-            steps = [round((b - a) * hz, 6) for a, b in zip(got, got[1:], strict=False)]
+            steps = [round((b - a) * hz, 6) for a, b in itertools.pairwise(got)]
             assert sorted(set(steps)) == [1.0]
     finally:
         for peer in peers:
