@@ -165,9 +165,7 @@ class RobotState:
         if self.safety_mode not in _MOVABLE_SAFETY_MODES:
             reasons.append(f"safety_mode is {_name(SafetyMode, self.safety_mode)}")
         if self.runtime_state != RuntimeState.PLAYING:
-            reasons.append(
-                f"runtime_state is {_name(RuntimeState, self.runtime_state)}, not PLAYING"
-            )
+            reasons.append(f"runtime_state is {_name(RuntimeState, self.runtime_state)}, not PLAYING")
         if not self.program_running:
             reasons.append("the control program does not report ready")
         return "; ".join(reasons)
@@ -208,15 +206,11 @@ def _positive_finite(name: str, value: float, upper: float) -> float:
     try:
         value = float(value)
     except (TypeError, ValueError) as error:
-        raise CommandRefusedError(
-            f"{name} is not a number: {value!r}", reason="bad_argument"
-        ) from error
+        raise CommandRefusedError(f"{name} is not a number: {value!r}", reason="bad_argument") from error
     if not math.isfinite(value):
         raise CommandRefusedError(f"{name} is {value}", reason="non_finite")
     if not 0 < value <= upper:
-        raise CommandRefusedError(
-            f"{name} = {value:g} is outside (0, {upper:g}]", reason="over_limit"
-        )
+        raise CommandRefusedError(f"{name} = {value:g} is outside (0, {upper:g}]", reason="over_limit")
     return value
 
 
@@ -267,8 +261,7 @@ def check_robot_ready(
     age = state.age_s(now_monotonic_s)
     if age > limits.max_state_age_s:
         raise CommandRefusedError(
-            f"the latest robot state is {age * 1e3:.1f} ms old "
-            f"(limit {limits.max_state_age_s * 1e3:.1f} ms)",
+            f"the latest robot state is {age * 1e3:.1f} ms old (limit {limits.max_state_age_s * 1e3:.1f} ms)",
             reason="stale_state",
         )
     if not state.is_running_normally():
@@ -289,9 +282,7 @@ def check_decel(decel_rad_s2: float, limits: CommandLimits) -> float:
             f"deceleration is not a number: {decel_rad_s2!r}", reason="bad_argument"
         ) from error
     if not math.isfinite(value) or value <= 0:
-        raise CommandRefusedError(
-            f"deceleration must be finite and > 0, got {value}", reason="bad_argument"
-        )
+        raise CommandRefusedError(f"deceleration must be finite and > 0, got {value}", reason="bad_argument")
     return min(value, limits.max_accel_rad_s2)
 
 
@@ -359,9 +350,7 @@ class RobotInterface(abc.ABC):
         After ``time_s`` without a new command the arm decelerates to rest by itself.
         Returns the command's sequence number. Raises :class:`CommandRefusedError`.
         """
-        qd, accel, duration = check_speedj(
-            qd_rad_s, accel_rad_s2, time_s, self.latest_state(), self.limits
-        )
+        qd, accel, duration = check_speedj(qd_rad_s, accel_rad_s2, time_s, self.latest_state(), self.limits)
         return self._send_speedj(qd, accel, duration)
 
     def speed_stop(self, decel_rad_s2: float) -> int:

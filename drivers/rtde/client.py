@@ -156,9 +156,7 @@ class RTDEClient(RobotInterface):
         try:
             sock = socket.create_connection((cfg.host, cfg.port), timeout=cfg.connect_timeout_s)
         except OSError as error:
-            raise RobotConnectionError(
-                f"cannot connect to RTDE at {cfg.host}:{cfg.port}: {error}"
-            ) from error
+            raise RobotConnectionError(f"cannot connect to RTDE at {cfg.host}:{cfg.port}: {error}") from error
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         reader = PacketReader()
         try:
@@ -175,9 +173,7 @@ class RTDEClient(RobotInterface):
             self._state = None
             self._error = None
             self._conn = conn
-        conn.thread = threading.Thread(
-            target=self._run, args=(conn,), name="rtde-client", daemon=True
-        )
+        conn.thread = threading.Thread(target=self._run, args=(conn,), name="rtde-client", daemon=True)
         conn.thread.start()
         self._wait_for_state(cfg.connect_timeout_s)
         if cfg.upload_program:
@@ -198,9 +194,7 @@ class RTDEClient(RobotInterface):
             return
         try:
             if self._error is None:
-                self._write_command(
-                    conn, Command.SPEED_STOP, decel=self.limits.max_accel_rad_s2 / 2
-                )
+                self._write_command(conn, Command.SPEED_STOP, decel=self.limits.max_accel_rad_s2 / 2)
                 with conn.send_lock:
                     conn.sock.sendall(protocol.encode_pause())
         except (OSError, RobotConnectionError, ProtocolError):
@@ -214,9 +208,7 @@ class RTDEClient(RobotInterface):
     def start_program(self) -> None:
         """Send the control program to the secondary interface and wait until it reports ready."""
         cfg = self.config
-        period = 1.0 / (
-            self.controller_version.max_frequency_hz if self.controller_version else 500.0
-        )
+        period = 1.0 / (self.controller_version.max_frequency_hz if self.controller_version else 500.0)
         script = render_control_script(
             ControlScriptParams(cfg.registers, period, cfg.watchdog_min_hz, cfg.gripper_output)
         )
@@ -348,9 +340,7 @@ class RTDEClient(RobotInterface):
 
     # ------------------------------------------------------------------ handshake
 
-    def _request(
-        self, sock: socket.socket, reader: PacketReader, data: bytes, reply: PacketType
-    ) -> Packet:
+    def _request(self, sock: socket.socket, reader: PacketReader, data: bytes, reply: PacketType) -> Packet:
         sock.sendall(data)
         deadline = time.monotonic() + self.config.connect_timeout_s
         while True:
@@ -361,8 +351,7 @@ class RTDEClient(RobotInterface):
             left = deadline - time.monotonic()
             if left <= 0:
                 raise RobotConnectionError(
-                    f"no reply to RTDE request {chr(reply)!r}"
-                    f" within {self.config.connect_timeout_s} s"
+                    f"no reply to RTDE request {chr(reply)!r} within {self.config.connect_timeout_s} s"
                 )
             sock.settimeout(left)
             try:
@@ -370,9 +359,7 @@ class RTDEClient(RobotInterface):
             except TimeoutError:
                 continue
             if not chunk:
-                raise RobotConnectionError(
-                    f"the controller closed the connection during {chr(reply)!r}"
-                )
+                raise RobotConnectionError(f"the controller closed the connection during {chr(reply)!r}")
             for packet in reader.feed(chunk):
                 if packet.type == reply:
                     return packet  # what follows stays in the reader for the stream thread
@@ -394,9 +381,7 @@ class RTDEClient(RobotInterface):
             PacketType.REQUEST_PROTOCOL_VERSION,
         )
         if not protocol.decode_accepted(reply):
-            raise ProtocolError(
-                f"the controller refused RTDE protocol version {protocol.PROTOCOL_VERSION}"
-            )
+            raise ProtocolError(f"the controller refused RTDE protocol version {protocol.PROTOCOL_VERSION}")
         reply = self._request(
             sock,
             reader,
@@ -490,9 +475,7 @@ class RTDEClient(RobotInterface):
             if not conn.stop.is_set():
                 self._fail(
                     conn,
-                    error
-                    if isinstance(error, RobotConnectionError)
-                    else RobotConnectionError(str(error)),
+                    error if isinstance(error, RobotConnectionError) else RobotConnectionError(str(error)),
                 )
         except OSError as error:
             if not conn.stop.is_set():

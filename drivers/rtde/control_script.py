@@ -22,7 +22,8 @@ Inputs (client → controller):
 Outputs (controller → client):
 
 ====================================  ===========================================
-``output_int_register_{b+0}``         1 while the program runs (it writes 0 at exit)
+``output_int_register_{b+0}``         1 once the program runs; a stopped program leaves it
+                                      as it was, so read it with ``runtime_state``
 ``output_int_register_{b+1}``         the sequence number of the last command applied
 ====================================  ===========================================
 
@@ -64,9 +65,7 @@ class RegisterMap:
 
     def __post_init__(self) -> None:
         if not 0 <= self.base <= 48 - 8:
-            raise ValueError(
-                f"register base must be in 0..40 (8 double registers), got {self.base}"
-            )
+            raise ValueError(f"register base must be in 0..40 (8 double registers), got {self.base}")
 
     # inputs
     @property

@@ -275,8 +275,7 @@ class PacketReader:
 def _expect_size(packet: Packet, what: str, size: int) -> None:
     if len(packet.payload) != size:
         raise ProtocolError(
-            f"malformed RTDE {what} ({packet.name}): payload is {len(packet.payload)} bytes,"
-            f" expected {size}"
+            f"malformed RTDE {what} ({packet.name}): payload is {len(packet.payload)} bytes, expected {size}"
         )
 
 
@@ -469,9 +468,7 @@ def decode_text_message(packet: Packet) -> TextMessage:
         level_enum = MessageLevel(level)
     except ValueError as error:
         raise ProtocolError(f"malformed RTDE text message: level {level} not in 0..3") from error
-    return TextMessage(
-        message.decode("utf-8", "replace"), source.decode("utf-8", "replace"), level_enum
-    )
+    return TextMessage(message.decode("utf-8", "replace"), source.decode("utf-8", "replace"), level_enum)
 
 
 # --------------------------------------------------------------------------- recipes
@@ -490,11 +487,7 @@ class Recipe:
             raise ProtocolError(
                 f"recipe {self.recipe_id}: {len(self.names)} names but {len(self.types)} types"
             )
-        unknown = [
-            f"{n}: {t}"
-            for n, t in zip(self.names, self.types, strict=True)
-            if t not in TYPE_FORMATS
-        ]
+        unknown = [f"{n}: {t}" for n, t in zip(self.names, self.types, strict=True) if t not in TYPE_FORMATS]
         if unknown:
             raise ProtocolError(f"recipe {self.recipe_id} has unusable types: {', '.join(unknown)}")
         if not 0 < self.recipe_id < 256:
@@ -532,9 +525,7 @@ class Recipe:
             )
         flat = self.struct.unpack(packet.payload)
         if flat[0] != self.recipe_id:
-            raise ProtocolError(
-                f"RTDE data package has recipe id {flat[0]}, expected {self.recipe_id}"
-            )
+            raise ProtocolError(f"RTDE data package has recipe id {flat[0]}, expected {self.recipe_id}")
         result: dict[str, Value] = {}
         i = 1
         for name, type_name in zip(self.names, self.types, strict=True):

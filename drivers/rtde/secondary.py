@@ -32,9 +32,7 @@ def send_script(host: str, script: str, port: int = SECONDARY_PORT, timeout_s: f
             sock.shutdown(socket.SHUT_WR)
             _drain(sock)
     except OSError as error:
-        raise RobotConnectionError(
-            f"cannot send the control program to {host}:{port}: {error}"
-        ) from error
+        raise RobotConnectionError(f"cannot send the control program to {host}:{port}: {error}") from error
     _log.info("sent a %d-byte URScript program to %s:%d", len(data), host, port)
 
 

@@ -101,9 +101,7 @@ class MockController:
         parsed = parse_control_script(self.loaded_script or "")
         if parsed is None:  # only recognised programs are ever loaded
             return
-        self.program = ControlProgram(
-            parsed, self.registers, self.backend, self.time_s, self._watchdog_stop
-        )
+        self.program = ControlProgram(parsed, self.registers, self.backend, self.time_s, self._watchdog_stop)
         self.runtime_state = RuntimeState.PLAYING
         self._event(f"program {self.program.name} started")
 
@@ -263,8 +261,7 @@ class MockController:
 
     def _why_not_movable(self) -> str:
         return (
-            f"robot_mode {RobotMode(self.robot_mode).name},"
-            f" safety_mode {SafetyMode(self.safety_mode).name}"
+            f"robot_mode {RobotMode(self.robot_mode).name}, safety_mode {SafetyMode(self.safety_mode).name}"
         )
 
     def _event(self, message: str) -> None:

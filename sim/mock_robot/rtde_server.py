@@ -237,17 +237,11 @@ class RTDEServer(ThreadedTCPServer):
         with self._lock:
             types = tuple(
                 IN_USE
-                if protocol.input_type(n) != NOT_FOUND
-                and self._owners.get(n, session) is not session
+                if protocol.input_type(n) != NOT_FOUND and self._owners.get(n, session) is not session
                 else protocol.input_type(n)
                 for n in names
             )
-            if (
-                NOT_FOUND in types
-                or IN_USE in types
-                or session.started
-                or session.next_recipe_id >= 256
-            ):
+            if NOT_FOUND in types or IN_USE in types or session.started or session.next_recipe_id >= 256:
                 return SetupReply(INVALID_RECIPE_ID, types)
             for name in names:
                 self._owners[name] = session

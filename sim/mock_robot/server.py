@@ -58,9 +58,7 @@ class MockRobot:
         self.backend = backend_factory()
         self.controller = MockController(self.backend, cb3=cfg.cb3, start_running=cfg.start_running)
         self.rtde = (
-            RTDEServer(self.controller, cfg.host, cfg.rtde_port)
-            if cfg.rtde_port is not None
-            else None
+            RTDEServer(self.controller, cfg.host, cfg.rtde_port) if cfg.rtde_port is not None else None
         )
         self.secondary = (
             ScriptServer(self.controller, cfg.host, cfg.secondary_port)
@@ -114,9 +112,7 @@ class MockRobot:
         self.stop()
 
     def _servers(self) -> list[RTDEServer | ScriptServer | DashboardServer]:
-        return [
-            s for s in (self.rtde, self.secondary, self.realtime, self.dashboard) if s is not None
-        ]
+        return [s for s in (self.rtde, self.secondary, self.realtime, self.dashboard) if s is not None]
 
     # ------------------------------------------------------------------ ports
 

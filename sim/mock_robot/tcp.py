@@ -75,9 +75,7 @@ class ThreadedTCPServer(abc.ABC):
                 return
             with self._clients_lock:
                 if len(self._clients) >= self.max_clients:
-                    _log.warning(
-                        "%s: refusing %s: %d clients already", self.name, addr, self.max_clients
-                    )
+                    _log.warning("%s: refusing %s: %d clients already", self.name, addr, self.max_clients)
                     sock.close()
                     continue
                 self._clients.add(sock)
