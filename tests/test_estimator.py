@@ -343,11 +343,6 @@ def test_update_with_default_gains_converges_the_pixel_rows(dt):
     assert err < 1e-6, err
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="finding: with the configured K = I and box-scaled Γ the depth row of θ (13 "
-    "parameters in metres) has a time constant of hours; weight it with K_33 ~ f²",
-)
 def test_update_with_default_gains_converges_the_depth_row():
     rng = np.random.default_rng(6)
     cam, x = random_camera(rng), visible_point(rng)

@@ -180,9 +180,9 @@ class EstimatorConfig:
     #: number of informative samples kept (the paper's k >= 20)
     memory_size: int = 24
     #: K (3x3), weight of the sample errors e_j ∈ R³
-    K: Gain = _gain(3, (1.0, 1.0, 1.0))
+    K: Gain = _gain(3, (1.0, 1.0, 4.0e5))
     #: Γ = gamma * diag(1 / s_k²) with s_k the box width of θ_k ("box"), or gamma * I ("none")
-    gamma: float = 0.005
+    gamma: float = 0.001
     scaling: Literal["box", "none"] = "box"
     #: a pose must bring at least this much new information (leverage) to enter the memory
     min_leverage: float = 0.05
@@ -218,8 +218,8 @@ class FilterConfig:
     slack_weight: float = 1e4
     #: obstacle rows kept in the QP (more visible obstacles are refused)
     max_obstacles: int = 4
-    eps_abs: float = 1e-6
-    eps_rel: float = 1e-6
+    eps_abs: float = 1e-5
+    eps_rel: float = 1e-5
     max_iter: int = 4000
 
     def _validate(self, ctx: _Context, key: str) -> None:

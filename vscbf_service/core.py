@@ -164,7 +164,7 @@ class ControlCore:
             if y_d_px is not None:
                 dy = y - np.asarray(y_d_px, dtype=float)
                 g = servo_term(P, qdot_prev, y, self.B, dy, target.depth_m)
-            target_status = self.target.update(r, y, target.depth_m, dt_s, g)
+            target_status = self.target.update_checked(r, y, float(target.depth_m), dt_s, g)
         obstacle_status: dict[str, EstimatorStatus] = {}
         rows = []
         for name, m in checked.items():
@@ -172,7 +172,7 @@ class ControlCore:
             est = self.obstacles.get(name)
             if est is None:
                 est = self.obstacles[name] = self._estimator(name, flange, pm)
-            obstacle_status[name] = est.update(r, pm.y_px, pm.depth_m, dt_s)
+            obstacle_status[name] = est.update_checked(r, pm.y_px, pm.depth_m, dt_s)
             rows.append(ObstacleRow(name, m, est.theta))
 
         # Nominal command.

@@ -25,6 +25,7 @@ if that increases det R.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,19 +52,19 @@ class EstimatorStatus:
 
 def check_measurement(y_px: np.ndarray, depth_m: float, size_px: tuple[int, int], what: str) -> np.ndarray:
     """Validate a pixel and a depth; raise :class:`MeasurementError` if unusable."""
-    y = np.asarray(y_px, dtype=float)
+    y = y_px if isinstance(y_px, np.ndarray) and y_px.dtype == np.float64 else np.asarray(y_px, dtype=float)
     if y.shape != (2,):
         raise MeasurementError(f"pixel must have shape (2,), got {y.shape}", what=what)
-    if not np.all(np.isfinite(y)):
+    u, v = float(y[0]), float(y[1])
+    if not (math.isfinite(u) and math.isfinite(v)):
         raise MeasurementError(f"pixel is not finite: {y}", what=what)
     width, height = size_px
-    if not (0.0 <= y[0] <= width - 1 and 0.0 <= y[1] <= height - 1):
-        raise MeasurementError(
-            f"pixel ({y[0]:.1f}, {y[1]:.1f}) is outside the {width}x{height} image", what=what
-        )
+    if not (0.0 <= u <= width - 1 and 0.0 <= v <= height - 1):
+        raise MeasurementError(f"pixel ({u:.1f}, {v:.1f}) is outside the {width}x{height} image", what=what)
     if np.ndim(depth_m) != 0:
         raise MeasurementError(f"depth must be a scalar, got shape {np.shape(depth_m)}", what=what)
-    if not np.isfinite(depth_m) or depth_m <= 0.0:
+    z = float(depth_m)
+    if not math.isfinite(z) or z <= 0.0:
         raise MeasurementError(f"depth must be finite and > 0 m, got {depth_m}", what=what)
     return y
 
@@ -71,9 +72,21 @@ def check_measurement(y_px: np.ndarray, depth_m: float, size_px: tuple[int, int]
 class SampleMemory:
     """k samples (r_j, s_j), kept to maximise det Σ r_j r_jᵀ."""
 
-    def __init__(self, capacity: int, min_leverage: float, regularisation: float = 1e-6):
+    def __init__(
+        self,
+        capacity: int,
+        min_leverage: float,
+        regularisation: float = 1e-6,
+        min_det_gain: float = 0.1,
+        min_change: float = 0.01,
+    ):
         self.capacity = capacity
         self.min_leverage = min_leverage
+        #: a full memory exchanges a sample only if det R grows by this fraction
+        self.min_det_gain = min_det_gain
+        #: poses whose r moved less than this (max norm) since the last offer are skipped
+        self.min_change = min_change
+        self._rinv: tuple[int, np.ndarray] | None = None
         self._eps = regularisation
         self.r = np.zeros((capacity, N_ROW))
         self.s = np.zeros((capacity, 3))
@@ -85,16 +98,21 @@ class SampleMemory:
         self._last_offered: np.ndarray | None = None
 
     def _information_inverse(self) -> np.ndarray:
-        return np.linalg.inv(self.R + self._eps * np.eye(N_ROW))
+        cache = self._rinv
+        if cache is not None and cache[0] == self.version:
+            return cache[1]
+        inv = np.linalg.inv(self.R + self._eps * np.eye(N_ROW))
+        self._rinv = (self.version, inv)
+        return inv
 
-    def offer(self, r: np.ndarray, s: np.ndarray, min_change: float = 1e-3) -> bool:
+    def offer(self, r: np.ndarray, s: np.ndarray) -> bool:
         """Offer a sample; keep it if it brings information. Returns whether kept.
 
         A pose whose regressor row moved less than ``min_change`` since the last offer
-        is not evaluated (it cannot bring information; this keeps the cycle cheap).
+        is not evaluated (it cannot bring enough information; this keeps cycles cheap).
         """
         last = self._last_offered
-        if last is not None and float(np.max(np.abs(r - last))) < min_change:
+        if last is not None and float(np.abs(r - last).max()) < self.min_change:
             return False
         self._last_offered = r.copy()
         Rinv = self._information_inverse()
@@ -106,7 +124,7 @@ class SampleMemory:
             # duplicating a high-leverage sample can even raise det R. Refuse a sample
             # whose difference to the nearest stored one brings too little leverage.
             diff = self.r[: self.count] - r
-            novelty = float(np.min(np.einsum("ij,jk,ik->i", diff, Rinv, diff)))
+            novelty = float(((diff @ Rinv) * diff).sum(axis=1).min())
             if novelty <= self.min_leverage:
                 return False
         if self.count < self.capacity:
@@ -117,11 +135,11 @@ class SampleMemory:
             return True
         # Exchange: det(R − r_j r_jᵀ + r rᵀ) / det R = (1 + ℓ)(1 − ℓ_j) + (r_jᵀ R⁻¹ r)².
         stored = self.r
-        lev_j = np.einsum("ij,jk,ik->i", stored, Rinv, stored)
+        lev_j = ((stored @ Rinv) * stored).sum(axis=1)
         cross = stored @ Rinv_r
         ratio = (1.0 + leverage) * (1.0 - lev_j) + cross**2
         j = int(np.argmax(ratio))
-        if ratio[j] <= 1.0 + self.min_leverage:
+        if ratio[j] <= 1.0 + self.min_det_gain:
             return False
         self._remove(j)
         self._put(j, r, s)
@@ -232,7 +250,18 @@ class AdaptiveEstimator:
             servo_term = np.asarray(servo_term, dtype=float)
             if servo_term.shape != (N_THETA,) or not np.all(np.isfinite(servo_term)):
                 raise MeasurementError("servo term must be a finite 39-vector", what=self.name)
-        s = depth_m * np.array([y[0], y[1], 1.0])
+        return self.update_checked(r, y, float(depth_m), float(dt_s), servo_term)
+
+    def update_checked(
+        self,
+        r: np.ndarray,
+        y: np.ndarray,
+        depth_m: float,
+        dt_s: float,
+        servo_term: np.ndarray | None = None,
+    ) -> EstimatorStatus:
+        """:meth:`update` for inputs the caller has already validated (the control core)."""
+        s = np.array([depth_m * y[0], depth_m * y[1], depth_m])
         accepted = self.memory.offer(r, s)
         rhs = self.gamma * self.theta + dt_s * self.memory.data_term(self.K)
         if servo_term is not None:
@@ -246,9 +275,10 @@ class AdaptiveEstimator:
         """The estimator's report at the current θ̂."""
         m = self.memory
         if m.count:
-            pred = m.r[: m.count] @ self.theta.reshape(3, N_ROW).T  # k x 3
-            e_px = m.s[: m.count, :2] / m.s[: m.count, 2:3] - pred[:, :2] / m.s[: m.count, 2:3]
-            residual = float(np.sqrt(np.mean(np.sum(e_px**2, axis=1))))
+            k = m.count
+            e = (m.s[:k, :2] - m.r[:k] @ self.theta.reshape(3, N_ROW)[:2].T) / m.s[:k, 2:3]
+            flat = e.ravel()
+            residual = math.sqrt(float(flat @ flat) / k)
         else:
             residual = 0.0
         return EstimatorStatus(m.count, residual, m.condition_number(), self._last_accepted)

@@ -40,6 +40,9 @@ from vscbf_service.intervals import IntervalArray
 _N_TAU = N_ROW - 1  # rows of P that can be nonzero
 _INF = np.inf
 _CHECK_TOL = 1e-9  # [m/s] an exact row counts as met down to this margin
+_TAU_P = 1e-9  # curvature on τ
+_TAU_Q = 1e-6  # linear cost on τ
+_OSQP_EXTRA: dict[str, object] = {}
 
 
 @dataclass(frozen=True)
@@ -108,6 +111,8 @@ class SafetyFilter:
         self.lo, self.hi = box.lo.copy(), box.hi.copy()
         self.mid = 0.5 * (box.lo + box.hi)
         self.half = 0.5 * (box.hi - box.lo)
+        self._mid3 = self.mid.reshape(3, N_ROW)
+        self._half3 = self.half.reshape(3, N_ROW)
         self.box_width_norm = float(np.linalg.norm(box.hi - box.lo))
         self.n = n_joints
         self.m_max = cfg.max_obstacles
@@ -150,10 +155,10 @@ class SafetyFilter:
         # on a slack pinned to 0 would wreck OSQP's conditioning for nothing. τ gets a
         # tiny linear cost that pushes it onto |P u| without biasing u, and is pinned to
         # 0 while no exact row uses it.
-        p_diag = np.concatenate([np.full(n, 2.0), np.full(_N_TAU, 1e-9), np.full(m, 2.0)])
+        p_diag = np.concatenate([np.full(n, 2.0), np.full(_N_TAU, _TAU_P), np.full(m, 2.0)])
         self._p_diag = p_diag.copy()
         self._q = np.zeros(self.nx)
-        self._q[self._itau] = 1e-6
+        self._q[self._itau] = _TAU_Q
         self._l = np.full(self.nc, -_INF)
         self._u = np.full(self.nc, _INF)
         self._l[self._r_box], self._u[self._r_box] = -self.limits, self.limits
@@ -166,10 +171,11 @@ class SafetyFilter:
             self._solver.setup(
                 sp.diags(p_diag, format="csc"), self._q, A, self._l, self._u,
                 eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
-                polishing=False, warm_starting=True, verbose=False,
+                polishing=False, warm_starting=True, verbose=False, **_OSQP_EXTRA,
             )
         except Exception as error:  # osqp raises ValueError and its own types
             raise SolverError(f"OSQP setup failed: {error}") from error
+        self._osqp_inf = float(osqp.constant("OSQP_INFTY"))
         self._accepted_status = {
             int(osqp.SolverStatus.OSQP_SOLVED), int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
         }
@@ -188,33 +194,67 @@ class SafetyFilter:
             * self.box_width_norm
         )
 
+    def _osqp_solve(self, A_data: np.ndarray) -> tuple[int, str, int, np.ndarray | None]:
+        """Update and solve; returns (status value, status text, iterations, x).
+
+        osqp's Python wrapper rebuilds a results namespace from every info field on
+        each solve (tens of µs); the extension object underneath it is used directly
+        when it is there, the public API otherwise.
+        """
+        ext = getattr(self._solver, "_solver", None)
+        if ext is not None and hasattr(ext, "update_data_vec") and hasattr(ext, "update_data_mat"):
+            ext.update_data_vec(q=self._q, l=np.maximum(self._l, -self._osqp_inf),
+                                u=np.minimum(self._u, self._osqp_inf))
+            ext.update_data_mat(P_x=self._p_diag, P_i=None, A_x=A_data, A_i=None)
+            ext.solve()
+            info = ext.info
+            return int(info.status_val), str(info.status), int(info.iter), np.array(ext.solution.x)
+        self._solver.update(q=self._q, l=self._l, u=self._u, Ax=A_data, Px=self._p_diag)
+        res = self._solver.solve(raise_error=False)
+        x = None if res.x is None else np.asarray(res.x)
+        return int(res.info.status_val), str(res.info.status), int(res.info.iter), x
+
     def constraint_data(
         self, P: np.ndarray, rows: Sequence[ObstacleRow]
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Per obstacle: h, the exact row's linear part, β, and the mode's row (lin, rhs).
 
         The mode's row reads ``mode_lin @ u − β @ τ >= mode_rhs`` (β only in ``exact``).
+        Vectorised over the obstacles (see :mod:`vscbf_service.cbf` for the terms).
         """
         cfg = self.cfg
         lam, gamma = cfg.lambda_m_per_px2, cfg.gamma_per_s
         k = len(rows)
-        h = np.zeros(k)
-        exact_lin = np.zeros((k, self.n))
-        beta = np.zeros((k, _N_TAU))
-        mode_lin = np.zeros((k, self.n))
-        mode_rhs = np.zeros(k)
-        for i, row in enumerate(rows):
-            meas = row.measurement.checked(row.name)
-            h[i] = cbf.barrier(meas, self.y_xi, lam, cfg.d_s_m)
-            c = cbf.rate_coefficients(meas, self.y_xi, lam)
-            exact_lin[i] = cbf.rate_row(c, self.mid, P)
-            beta[i] = cbf.robust_weights(c, self.half)
-            if self.mode == "paper":
-                mode_lin[i] = cbf.rate_row(c, row.theta_hat, P)
-                mode_rhs[i] = -gamma * h[i] + self.paper_bound(row, P)
-            else:
-                mode_lin[i] = exact_lin[i]
-                mode_rhs[i] = -gamma * h[i]
+        if k == 0:
+            empty = np.zeros((0, self.n))
+            return np.zeros(0), empty, np.zeros((0, _N_TAU)), empty, np.zeros(0)
+        y = np.array([r.measurement.center_px for r in rows], dtype=float)
+        radius = np.array([r.measurement.radius_px for r in rows], dtype=float)
+        z_min = np.array([r.measurement.min_depth_m for r in rows], dtype=float)
+        z_pt = np.array([r.measurement.point_depth_m for r in rows], dtype=float)
+        if (
+            y.shape != (k, 2) or not np.isfinite(y).all() or not np.isfinite(radius).all()
+            or not (radius >= 0).all() or not (z_min > 0).all() or not (z_pt > 0).all()
+            or not np.isfinite(z_min).all() or not np.isfinite(z_pt).all()
+        ):
+            for r in rows:  # name the offending obstacle
+                r.measurement.checked(r.name)
+        d = y - self.y_xi
+        h = lam * (np.einsum("ij,ij->i", d, d) - radius**2) + (z_min - cfg.d_s_m)
+        kk = 2.0 * lam / z_pt
+        c = np.empty((k, 3))
+        c[:, 0] = kk * d[:, 0]
+        c[:, 1] = kk * d[:, 1]
+        c[:, 2] = 1.0 - kk * np.einsum("ij,ij->i", d, y)
+        exact_lin = (c @ self._mid3) @ P
+        beta = (np.abs(c) @ self._half3)[:, :_N_TAU]
+        if self.mode == "paper":
+            theta = np.array([r.theta_hat for r in rows]).reshape(k, 3, N_ROW)
+            mode_lin = np.einsum("kb,kbl->kl", c, theta) @ P
+            mode_rhs = -gamma * h + np.array([self.paper_bound(r, P) for r in rows])
+        else:
+            mode_lin = exact_lin
+            mode_rhs = -gamma * h
         return h, exact_lin, beta, mode_lin, mode_rhs
 
     def solve(self, u_nom: np.ndarray, P: np.ndarray, rows: Sequence[ObstacleRow]) -> FilterResult:
@@ -272,18 +312,10 @@ class SafetyFilter:
                 upper[slack_rows[i]] = mode_rhs[i] / row_scale[i]
                 self._p_diag[self._islack.start + i] = 2.0 * cfg.slack_weight
         self._q[self._iu] = -2.0 * u_nom
-        self._solver.update(q=self._q, l=lower, u=upper, Ax=A[self._gather], Px=self._p_diag)
-        try:
-            res = self._solver.solve(raise_error=False)
-        except TypeError:  # older osqp without raise_error
-            res = self._solver.solve()
-        status_val = res.info.status_val
-        status = str(res.info.status)
-        iterations = int(res.info.iter)
-        if int(status_val) not in self._accepted_status or res.x is None:
+        status_val, status, iterations, x = self._osqp_solve(A[self._gather])
+        if status_val not in self._accepted_status or x is None:
             return self._fail(u_nom, rows, t0, f"OSQP: {status}", h=h, iterations=iterations)
-        x = np.asarray(res.x)
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             return self._fail(u_nom, rows, t0, f"OSQP returned non-finite values ({status})", h=h)
         u = np.clip(x[self._iu], -self.limits, self.limits)
         slack = np.maximum(x[self._islack][: len(rows)], 0.0) * row_scale
