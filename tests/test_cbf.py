@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from vscbf_service import camera_model as cm
@@ -102,13 +102,23 @@ def test_point_depth_defaults_to_the_minimum_depth():
 # --------------------------------------------------------------------------- ḣ
 
 
+def point_in_view(cam, fl, pixel, depth):
+    """The base-frame point that ``cam`` at flange ``fl`` sees at ``pixel`` and ``depth``."""
+    R_c, t_c = cam.extrinsic
+    p_cam = np.linalg.solve(cam.K, np.array([pixel[0], pixel[1], 1.0])) * depth
+    return fl.R @ (R_c.T @ (p_cam - t_c)) + fl.xi
+
+
+pixels = st.tuples(_in((0.0, 639.0)), _in((0.0, 479.0)))
+
+
 @SETTINGS
-@given(joints, cameras, points, velocities, _in((0.0, 80.0)))
-def test_rate_row_with_true_theta_is_the_true_rate_of_h(q, cam, x, u, radius):
+@given(joints, cameras, pixels, _in((0.12, 1.0)), velocities, _in((0.0, 80.0)))
+def test_rate_row_with_true_theta_is_the_true_rate_of_h(q, cam, pixel, depth, u, radius):
     """ḣ from finite differences of h along u (true projection, constant radius)."""
     fl = kin().state(q)
+    x = point_in_view(cam, fl, pixel, depth)
     y, z = cm.project(cam, fl, x)
-    assume(z > 0.1 and np.all(np.abs(y) < 1e4))
     meas = true_measurement(cam, q, x, radius)
     theta = cm.theta_from_physical(cam, x)
     P = cm.motion_regressor(fl)
@@ -128,12 +138,12 @@ def test_rate_row_with_true_theta_is_the_true_rate_of_h(q, cam, x, u, radius):
 
 
 @SETTINGS
-@given(joints, cameras, points, points, cameras, velocities, _in((0.0, 80.0)))
-def test_rate_decomposes_into_estimate_and_error_term(q, cam, x, x_hat, cam_hat, u, radius):
+@given(joints, cameras, pixels, _in((0.06, 1.0)), points, cameras, velocities, _in((0.0, 80.0)))
+def test_rate_decomposes_into_estimate_and_error_term(q, cam, pixel, depth, x_hat, cam_hat, u, radius):
     """ḣ = ĝ u − w(u)ᵀ(θ̂ − θ), ĝ = rate_row(c, θ̂, P), w(u) = W u."""
     fl = kin().state(q)
+    x = point_in_view(cam, fl, pixel, depth)
     y, z = cm.project(cam, fl, x)
-    assume(z > 0.05)
     meas = true_measurement(cam, q, x, radius)
     theta = cm.theta_from_physical(cam, x)
     theta_hat = cm.theta_from_physical(cam_hat, x_hat)

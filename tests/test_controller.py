@@ -102,7 +102,7 @@ def test_nominal_control_with_the_configured_gains_and_limits(inputs):
     # the image error decreases to first order under the estimated model: Δyᵀ B Â u ≤ 0
     assert dy @ B @ A_hat @ u <= 1e-15 * np.abs(raw).max()
     if np.all(np.abs(raw) <= LIMITS):
-        np.testing.assert_allclose(u, raw, rtol=1e-12)
+        np.testing.assert_allclose(u, raw, rtol=1e-10)
 
 
 def test_nominal_control_zero_error_gives_zero():

@@ -100,8 +100,6 @@ def test_exact_is_optimal_against_the_39_variable_form(setup):
     assert any(c.active for c in res.constraints)
 
 
-@pytest.mark.xfail(strict=True, reason="known open bug: OSQP hits max_iter when the paper's "
-                   "bound forces a large slack (issue 2 stays open)")
 def test_modes_differ_and_off_passes_nominal(setup):
     _, kin, box, _ = setup
     P = cm.motion_regressor(kin.state(Q0))
@@ -119,8 +117,6 @@ def test_modes_differ_and_off_passes_nominal(setup):
     assert exact.slack_total == 0
 
 
-@pytest.mark.xfail(strict=True, reason="known open bug: OSQP hits max_iter on a slack row with "
-                   "zero nominal command (issue 2 stays open); the result fails closed (u = 0)")
 def test_negative_h_uses_slack_and_says_so(setup):
     _, kin, box, _ = setup
     sf = make_filter(setup)
@@ -142,14 +138,38 @@ def test_too_many_obstacles_fails_closed(setup):
     assert not res.ok and np.all(res.u == 0) and "max_obstacles" in res.reason
 
 
-def test_solver_failure_gives_zero_with_reason(setup):
+def test_solver_failure_gives_zero_with_reason(setup, monkeypatch):
+    """Infeasible, non-convex or otherwise failed solves command zero and say why."""
+    import osqp
+
     _, kin, box, _ = setup
-    sf = make_filter(setup, max_iter=10, eps_abs=1e-12, eps_rel=1e-12)
+    sf = make_filter(setup)
     P = cm.motion_regressor(kin.state(Q0))
+    infeasible = int(osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE)
+    monkeypatch.setattr(sf, "_osqp_solve", lambda A: (infeasible, "primal infeasible", 40, None))
     res = sf.solve(np.array([0.5, -0.5, 0.5, 1.0, -1.0, 1.0]), P, rows_for(3, box, depth=0.1))
     assert not res.ok
     assert np.all(res.u == 0.0)
-    assert res.reason.startswith("OSQP")
+    assert res.reason == "OSQP: primal infeasible"
+
+
+def test_iterate_at_the_iteration_cap_is_certified(setup):
+    """A solve stopped at max_iter is checked and scaled until the exact rows hold."""
+    cfg, kin, box, _ = setup
+    sf = make_filter(setup, max_iter=10, eps_abs=1e-12, eps_rel=1e-12)
+    rng = np.random.default_rng(5)
+    scaled = 0
+    for _ in range(20):
+        P = cm.motion_regressor(kin.state(Q0 + rng.normal(scale=0.2, size=6)))
+        rows = rows_for(3, box, depth=rng.uniform(0.085, 0.12))
+        res = sf.solve(rng.uniform(-1, 1, 6) * sf.limits, P, rows)
+        assert res.ok and res.status == "maximum iterations reached"
+        scaled += res.scaled_by < 1.0
+        for row, rep in zip(rows, res.constraints, strict=True):
+            c = cbf.rate_coefficients(row.measurement, sf.y_xi, cfg.filter.lambda_m_per_px2)
+            worst = cbf.worst_case_rate(c, P, box.lo, box.hi, res.u)
+            assert worst >= -cfg.filter.gamma_per_s * max(rep.h, 0.0) - 1e-9
+    assert scaled > 0  # the check did act on some iterates
 
 
 def test_non_finite_nominal_fails_closed(setup):

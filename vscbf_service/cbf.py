@@ -23,6 +23,7 @@ cancels: the exact constraint depends on the box, not on the estimate.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,15 +55,17 @@ class ObstacleMeasurement:
     def checked(self, what: str) -> ObstacleMeasurement:
         """Validate finiteness and signs; raise :class:`MeasurementError` otherwise."""
         c = np.asarray(self.center_px, dtype=float)
-        if c.shape != (2,) or not np.all(np.isfinite(c)):
+        if c.shape != (2,) or not (math.isfinite(c[0]) and math.isfinite(c[1])):
             raise MeasurementError(f"obstacle centre must be a finite (2,) pixel, got {c}", what=what)
-        if not np.isfinite(self.radius_px) or self.radius_px < 0:
-            raise MeasurementError(
-                f"obstacle radius must be finite and >= 0 px, got {self.radius_px}", what=what
-            )
+        for name, value in (("radius_px", self.radius_px), ("min_depth_m", self.min_depth_m),
+                            ("center_depth_m", self.point_depth_m)):
+            if np.ndim(value) != 0 or not math.isfinite(value):
+                raise MeasurementError(f"{name} must be a finite scalar, got {value}", what=what)
+        if self.radius_px < 0:
+            raise MeasurementError(f"obstacle radius must be >= 0 px, got {self.radius_px}", what=what)
         for name, z in (("min_depth_m", self.min_depth_m), ("center_depth_m", self.point_depth_m)):
-            if not np.isfinite(z) or z <= 0:
-                raise MeasurementError(f"{name} must be finite and > 0 m, got {z}", what=what)
+            if z <= 0:
+                raise MeasurementError(f"{name} must be > 0 m, got {z}", what=what)
         return self
 
 

@@ -218,9 +218,10 @@ class FilterConfig:
     slack_weight: float = 1e4
     #: obstacle rows kept in the QP (more visible obstacles are refused)
     max_obstacles: int = 4
-    eps_abs: float = 1e-5
-    eps_rel: float = 1e-5
-    max_iter: int = 4000
+    eps_abs: float = 1e-4
+    eps_rel: float = 1e-4
+    #: OSQP iteration cap; an iterate that reaches it is checked and scaled like any other
+    max_iter: int = 500
 
     def _validate(self, ctx: _Context, key: str) -> None:
         for name in ("lambda_m_per_px2", "d_s_m", "gamma_per_s", "slack_weight", "eps_abs", "eps_rel"):

@@ -18,7 +18,7 @@ def limit_speed(u: np.ndarray, limits_rad_s: np.ndarray) -> tuple[np.ndarray, fl
     if ratio <= 1.0:
         return u, 1.0
     # u / ratio can overshoot the binding limit by an ulp; clipping removes only that
-    return np.clip(u / ratio, -limits_rad_s, limits_rad_s), 1.0 / ratio
+    return np.minimum(np.maximum(u / ratio, -limits_rad_s), limits_rad_s), 1.0 / ratio
 
 
 def nominal_control(

@@ -215,12 +215,31 @@ class AdaptiveEstimator:
         return (self.K @ E).ravel()
 
     def _step_matrix(self, dt: float) -> np.ndarray:
+        """(Γ + dt H)⁻¹, cached per memory version and dt.
+
+        With a diagonal K (the usual case) H = K ⊗ R is block diagonal, so the inverse
+        is three 13x13 inverses, returned as a (3, 13, 13) stack; otherwise the full
+        39x39 inverse.
+        """
         cache = self._step_cache
         if cache is not None and cache[0] == self.memory.version and cache[1] == dt:
             return cache[2]
-        G = np.linalg.inv(np.diag(self.gamma) + dt * self.information())
+        K = self.K
+        R = self.memory.R
+        if np.count_nonzero(K - np.diag(np.diag(K))) == 0:
+            g = self.gamma.reshape(3, N_ROW)
+            G = np.linalg.inv(
+                g[:, :, None] * np.eye(N_ROW)[None] + dt * np.diag(K)[:, None, None] * R[None]
+            )
+        else:
+            G = np.linalg.inv(np.diag(self.gamma) + dt * self.information())
         self._step_cache = (self.memory.version, dt, G)
         return G
+
+    def _apply_step(self, G: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        if G.ndim == 3:
+            return (G @ rhs.reshape(3, N_ROW, 1)).ravel()
+        return G @ rhs
 
     # -- one cycle ----------------------------------------------------------------------
 
@@ -266,8 +285,8 @@ class AdaptiveEstimator:
         rhs = self.gamma * self.theta + dt_s * self.memory.data_term(self.K)
         if servo_term is not None:
             rhs += dt_s * servo_term
-        theta = self._step_matrix(dt_s) @ rhs
-        self.theta = np.clip(theta, self.box.lo, self.box.hi)
+        theta = self._apply_step(self._step_matrix(dt_s), rhs)
+        self.theta = np.minimum(np.maximum(theta, self.box.lo), self.box.hi)
         self._last_accepted = accepted
         return self.status()
 

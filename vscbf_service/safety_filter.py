@@ -40,8 +40,6 @@ from vscbf_service.intervals import IntervalArray
 _N_TAU = N_ROW - 1  # rows of P that can be nonzero
 _INF = np.inf
 _CHECK_TOL = 1e-9  # [m/s] an exact row counts as met down to this margin
-_TAU_P = 1e-9  # curvature on τ
-_TAU_Q = 1e-6  # linear cost on τ
 _OSQP_EXTRA: dict[str, object] = {}
 
 
@@ -127,6 +125,8 @@ class SafetyFilter:
         self._r_tau_plus = slice(n + _N_TAU, n + 2 * _N_TAU)
         self._r_cbf = slice(n + 2 * _N_TAU, n + 2 * _N_TAU + m)
         self._r_slack = slice(n + 2 * _N_TAU + m, n + 2 * _N_TAU + 2 * m)
+        self._cbf_rows = np.arange(self._r_cbf.start, self._r_cbf.stop)
+        self._slack_rows = np.arange(self._r_slack.start, self._r_slack.stop)
         self.nc = n + 2 * _N_TAU + 2 * m
 
         pattern = np.zeros((self.nc, self.nx))
@@ -151,14 +151,26 @@ class SafetyFilter:
         self._A_dense[self._r_cbf, self._islack] = np.eye(m)
         self._A_dense[self._r_slack, self._islack] = np.eye(m)
 
+        # The objective. τ costs (ε/2)‖τ‖², which makes τ = |P u| at the optimum (with a
+        # cost of zero the τ directions are degenerate and ADMM crawls along them), and the
+        # u block carries −ε PᵀP to cancel it exactly: at the optimum the objective is
+        # ‖u − û‖² − ‖û‖², nothing else. ε <= 1 / tr(PᵀP) keeps the u block >= I.
         # A slack costs slack_weight * s², but only while it is allowed: a large curvature
-        # on a slack pinned to 0 would wreck OSQP's conditioning for nothing. τ gets a
-        # tiny linear cost that pushes it onto |P u| without biasing u, and is pinned to
-        # 0 while no exact row uses it.
-        p_diag = np.concatenate([np.full(n, 2.0), np.full(_N_TAU, _TAU_P), np.full(m, 2.0)])
-        self._p_diag = p_diag.copy()
+        # on a slack pinned to 0 would wreck OSQP's conditioning for nothing.
+        p_pattern = np.zeros((self.nx, self.nx))
+        p_pattern[self._iu, self._iu] = 1.0
+        p_pattern[np.arange(self.nx), np.arange(self.nx)] = 1.0
+        P_csc = sp.csc_matrix(np.triu(p_pattern))
+        P_csc.sort_indices()
+        self._p_gather = (P_csc.indices.copy(), np.repeat(np.arange(self.nx), np.diff(P_csc.indptr)))
+        self._P_dense = np.zeros((self.nx, self.nx))
+        self._P_dense[self._iu, self._iu] = 2.0 * np.eye(n)
+        self._P_dense[self._itau, self._itau] = np.eye(_N_TAU)
+        self._P_dense[self._islack, self._islack] = 2.0 * np.eye(m)
+        self._p_diag_idx = np.arange(self.nx)
+        P_csc.data = self._P_dense[self._p_gather]
         self._q = np.zeros(self.nx)
-        self._q[self._itau] = _TAU_Q
+        self._slack_sigma = 1.0 / float(np.sqrt(cfg.slack_weight))
         self._l = np.full(self.nc, -_INF)
         self._u = np.full(self.nc, _INF)
         self._l[self._r_box], self._u[self._r_box] = -self.limits, self.limits
@@ -169,15 +181,25 @@ class SafetyFilter:
         self._solver = osqp.OSQP()
         try:
             self._solver.setup(
-                sp.diags(p_diag, format="csc"), self._q, A, self._l, self._u,
+                P_csc, self._q, A, self._l, self._u,
                 eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
-                polishing=False, warm_starting=True, verbose=False, **_OSQP_EXTRA,
+                polishing=False, warm_starting=True, verbose=False,
+                # Check convergence and adapt ρ every 10 iterations (default 25 and
+                # automatic): measured on closed-loop instances, the median solve drops from
+                # 50 to 30 iterations and the 99th percentile from 175 to 120.
+                check_termination=10, adaptive_rho_interval=10,
+                **_OSQP_EXTRA,
             )
         except Exception as error:  # osqp raises ValueError and its own types
             raise SolverError(f"OSQP setup failed: {error}") from error
         self._osqp_inf = float(osqp.constant("OSQP_INFTY"))
+        # An iterate that stopped at max_iter is still used: it is checked against the
+        # exact rows below (and scaled towards 0 until it meets them) like any solution.
+        # Infeasibility, non-convexity and the like fail closed.
         self._accepted_status = {
-            int(osqp.SolverStatus.OSQP_SOLVED), int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+            int(osqp.SolverStatus.OSQP_SOLVED),
+            int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE),
+            int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED),
         }
 
     # ---------------------------------------------------------------------------------
@@ -205,11 +227,11 @@ class SafetyFilter:
         if ext is not None and hasattr(ext, "update_data_vec") and hasattr(ext, "update_data_mat"):
             ext.update_data_vec(q=self._q, l=np.maximum(self._l, -self._osqp_inf),
                                 u=np.minimum(self._u, self._osqp_inf))
-            ext.update_data_mat(P_x=self._p_diag, P_i=None, A_x=A_data, A_i=None)
+            ext.update_data_mat(P_x=self._P_dense[self._p_gather], P_i=None, A_x=A_data, A_i=None)
             ext.solve()
             info = ext.info
             return int(info.status_val), str(info.status), int(info.iter), np.array(ext.solution.x)
-        self._solver.update(q=self._q, l=self._l, u=self._u, Ax=A_data, Px=self._p_diag)
+        self._solver.update(q=self._q, l=self._l, u=self._u, Ax=A_data, Px=self._P_dense[self._p_gather])
         res = self._solver.solve(raise_error=False)
         x = None if res.x is None else np.asarray(res.x)
         return int(res.info.status_val), str(res.info.status), int(res.info.iter), x
@@ -261,77 +283,98 @@ class SafetyFilter:
         """Filter û [rad/s] at the motion regressor P(q) with the visible obstacles."""
         t0 = time.perf_counter()
         u_nom = np.asarray(u_nom, dtype=float)
-        cfg = self.cfg
-        if not np.all(np.isfinite(u_nom)) or not np.all(np.isfinite(P)):
-            return self._fail(u_nom, (), t0, "non-finite nominal command or kinematics")
-        if len(rows) > self.m_max:
+        if u_nom.shape != (self.n,) or not np.isfinite(u_nom).all() or not np.isfinite(P).all():
+            return self._fail(u_nom, (), t0, "non-finite or malformed nominal command or kinematics")
+        k = len(rows)
+        if k > self.m_max:
             return self._fail(
                 u_nom, (), t0,
-                f"{len(rows)} obstacles visible but the filter has rows for {self.m_max} "
-                "(filter.max_obstacles)",
+                f"{k} obstacles visible but the filter has rows for {self.m_max} (filter.max_obstacles)",
             )
-        gamma = cfg.gamma_per_s
         h, exact_lin, beta, mode_lin, mode_rhs = self.constraint_data(P, rows)
         P12 = P[:_N_TAU]
+        lim = self.limits
         if self.mode == "off":
-            u = np.clip(u_nom, -self.limits, self.limits)
-            return self._report(u, u_nom, rows, h, exact_lin, beta, mode_lin, mode_rhs, P12,
-                                np.zeros(len(rows)), t0, "off", 0, 1.0)
+            u = np.minimum(np.maximum(u_nom, -lim), lim)
+            return self._report(u, u_nom, rows, h, self._exact_margins(u, h, exact_lin, beta, P12),
+                                mode_rhs, np.zeros(k), t0, "off", 0, 1.0)
 
-        # Fill the per-cycle entries of A, l, u, q.
-        A = self._A_dense
-        A[self._r_tau_minus, self._iu] = -P12
-        A[self._r_tau_plus, self._iu] = P12
-        A[self._r_cbf, self._iu] = 0.0
-        A[self._r_cbf, self._itau] = 0.0
-        lower, upper = self._l, self._u
-        cbf_rows = np.arange(self._r_cbf.start, self._r_cbf.stop)
-        slack_rows = np.arange(self._r_slack.start, self._r_slack.stop)
-        lower[cbf_rows] = -_INF
-        upper[slack_rows] = 0.0
-        self._q[self._islack] = 0.0
-        self._p_diag[self._islack] = 2.0
+        # Fill the per-cycle entries of A, l, u, q, P.
+        A, lower, upper = self._A_dense, self._l, self._u
+        cbf_rows, slack_rows = self._cbf_rows, self._slack_rows
+        iu, itau = self._iu, self._itau
+        uses_tau = self.mode == "exact" and k > 0
         # τ rows: τ >= ±P u while an exact row is present, else τ pinned to 0 (and the
         # u coefficients zeroed, so the rows say 0 <= τ <= 0).
-        uses_tau = self.mode == "exact" and len(rows) > 0
-        tau_upper = _INF if uses_tau else 0.0
-        upper[self._r_tau_minus] = tau_upper
-        upper[self._r_tau_plus] = tau_upper
-        if not uses_tau:
-            A[self._r_tau_minus, self._iu] = 0.0
-            A[self._r_tau_plus, self._iu] = 0.0
-        row_scale = np.ones(len(rows))
-        for i in range(len(rows)):
-            A[cbf_rows[i], self._iu] = mode_lin[i] / row_scale[i]
-            if self.mode == "exact":
-                A[cbf_rows[i], self._itau] = -beta[i] / row_scale[i]
-            lower[cbf_rows[i]] = mode_rhs[i] / row_scale[i]
-            if mode_rhs[i] > 0.0:
-                # u = 0 does not meet the row: allow a slack, at most down to "no worse
-                # than now" (the row at 0), so that u = 0 stays feasible.
-                upper[slack_rows[i]] = mode_rhs[i] / row_scale[i]
-                self._p_diag[self._islack.start + i] = 2.0 * cfg.slack_weight
-        self._q[self._iu] = -2.0 * u_nom
+        Pd = self._P_dense
+        if uses_tau:
+            A[self._r_tau_minus, iu] = -P12
+            A[self._r_tau_plus, iu] = P12
+            upper[self._r_tau_minus] = _INF
+            upper[self._r_tau_plus] = _INF
+            M = P12.T @ P12
+            eps = 1.0 / max(1.0, float(np.trace(M)))
+            Pd[iu, iu] = 2.0 * np.eye(self.n) - eps * M
+            Pd[itau, itau] = eps * np.eye(_N_TAU)
+        else:
+            Pd[iu, iu] = 2.0 * np.eye(self.n)
+            Pd[itau, itau] = np.eye(_N_TAU)
+            A[self._r_tau_minus, iu] = 0.0
+            A[self._r_tau_plus, iu] = 0.0
+            upper[self._r_tau_minus] = 0.0
+            upper[self._r_tau_plus] = 0.0
+        A[self._r_cbf, iu] = 0.0
+        A[self._r_cbf, itau] = 0.0
+        lower[self._r_cbf] = -_INF
+        upper[self._r_slack] = 0.0
+        A[self._cbf_rows, self._p_diag_idx[self._islack]] = 1.0
+        if k:
+            A[cbf_rows[:k], iu] = mode_lin
+            if uses_tau:
+                A[cbf_rows[:k], itau] = -beta
+            lower[cbf_rows[:k]] = mode_rhs
+            # A row that u = 0 does not meet gets a slack, at most down to "no worse than
+            # now" (the row at 0), so that u = 0 stays feasible.
+            # The slack is scaled, s = σ s' with σ = 1/√w: s' has unit curvature (w s² =
+            # s'²), which keeps OSQP's KKT system well conditioned for any weight w.
+            needs = mode_rhs > 0.0
+            if needs.any():
+                sigma = self._slack_sigma
+                upper[slack_rows[:k][needs]] = mode_rhs[needs] / sigma
+                cols = self._islack.start + np.flatnonzero(needs)
+                A[cbf_rows[:k][needs], cols] = sigma
+        self._q[iu] = -2.0 * u_nom
         status_val, status, iterations, x = self._osqp_solve(A[self._gather])
         if status_val not in self._accepted_status or x is None:
             return self._fail(u_nom, rows, t0, f"OSQP: {status}", h=h, iterations=iterations)
         if not np.isfinite(x).all():
             return self._fail(u_nom, rows, t0, f"OSQP returned non-finite values ({status})", h=h)
-        u = np.clip(x[self._iu], -self.limits, self.limits)
-        slack = np.maximum(x[self._islack][: len(rows)], 0.0) * row_scale
+        u = np.minimum(np.maximum(x[iu], -lim), lim)
 
-        # Check against the exact rows; scale towards 0 where a row with h >= 0 is missed.
+        # Certify against the exact rows. Row i needs g_i(u) >= f_i with g_i the worst-case
+        # ḣ_i + γh_i (see _exact_margins), f_i = 0 while h_i >= 0 and f_i = γh_i ("no worse
+        # than now") while h_i < 0. g_i is concave with g_i(0) = γh_i >= f_i, so
+        # g_i(s u) >= s g_i(u) + (1 − s) γh_i >= f_i for s <= (γh_i − f_i) / (γh_i − g_i(u)):
+        # a missed row scales u towards 0 by the largest such s.
         scaled_by = 1.0
         g = self._exact_margins(u, h, exact_lin, beta, P12)
-        missed = g < -_CHECK_TOL
-        if np.any(missed & (h >= 0.0)) and self.mode == "exact":
-            # g concave with g(0) = γh >= 0: g(s u) >= s g(u) + (1 − s) γh >= 0 for this s.
-            gh = gamma * h
-            s_each = np.where(missed & (h >= 0), gh / np.maximum(gh - g, 1e-300), 1.0)
-            scaled_by = float(np.clip(np.min(s_each), 0.0, 1.0))
-            u = u * scaled_by
-        return self._report(u, u_nom, rows, h, exact_lin, beta, mode_lin, mode_rhs, P12,
-                            slack, t0, status, iterations, scaled_by)
+        if self.mode == "exact":
+            g0 = self.cfg.gamma_per_s * h
+            floor = np.minimum(0.0, g0)
+            missed = g < floor - _CHECK_TOL
+            if missed.any():
+                s_max = (g0[missed] - floor[missed]) / (g0[missed] - g[missed])
+                scaled_by = min(1.0, max(0.0, float(s_max.min())))
+                u = u * scaled_by
+                g = self._exact_margins(u, h, exact_lin, beta, P12)
+                if (g < floor - 1e-7).any():  # cannot happen; fail closed if it does
+                    return self._fail(u_nom, rows, t0, "exact row missed after scaling", h=h)
+        margins = g if self.mode == "exact" else mode_lin @ u - mode_rhs
+        # The slack reported is the shortfall of the returned u against the mode's row (the
+        # QP's slack variable is only as accurate as the solver's iterate).
+        slack = np.maximum(-margins, 0.0)
+        return self._report(u, u_nom, rows, h, margins, mode_rhs, slack, t0, status, iterations,
+                            scaled_by)
 
     # ---------------------------------------------------------------------------------
 
@@ -347,40 +390,30 @@ class SafetyFilter:
         u_nom: np.ndarray,
         rows: Sequence[ObstacleRow],
         h: np.ndarray,
-        exact_lin: np.ndarray,
-        beta: np.ndarray,
-        mode_lin: np.ndarray,
+        margins: np.ndarray,
         mode_rhs: np.ndarray,
-        P12: np.ndarray,
         slack: np.ndarray,
         t0: float,
         status: str,
         iterations: int,
         scaled_by: float,
     ) -> FilterResult:
-        if self.mode == "paper":
-            margins = mode_lin @ u - mode_rhs
-        else:
-            margins = self._exact_margins(u, h, exact_lin, beta, P12)
-        scale = 1e-6 * (1.0 + np.abs(mode_rhs))
+        # A row is active when it binds within the solver's tolerance.
+        tol = 10.0 * (self.cfg.eps_abs + self.cfg.eps_rel * np.abs(mode_rhs))
+        active = (margins <= tol) & (self.mode != "off")
         reports = tuple(
-            ConstraintReport(
-                row.name, float(h[i]), float(margins[i]),
-                bool(margins[i] <= scale[i] and self.mode != "off"),
-                float(slack[i]), float(mode_rhs[i]),
+            ConstraintReport(row.name, hi, mi, ai, si, bi)
+            for row, hi, mi, ai, si, bi in zip(
+                rows, h.tolist(), margins.tolist(), active.tolist(), slack.tolist(), mode_rhs.tolist(),
+                strict=True,
             )
-            for i, row in enumerate(rows)
         )
-        ok = True
         reason = ""
-        if self.mode == "exact" and np.any((margins < -1e-7) & (h >= 0)):
-            # Cannot happen after the scaling above; fail closed if it ever does.
-            return self._fail(u_nom, rows, t0, "exact row missed after scaling", h=h)
-        if np.any(h < 0):
-            reason = "h < 0 on " + ", ".join(r.name for r, hi in zip(rows, h, strict=True) if hi < 0)
-        if np.any(slack > 1e-9):
+        if k_neg := [r.name for r, hi in zip(rows, h.tolist(), strict=True) if hi < 0]:
+            reason = "h < 0 on " + ", ".join(k_neg)
+        if (slack > 1e-9).any():
             reason = (reason + "; " if reason else "") + "slack used"
-        return FilterResult(u, u_nom, self.mode, status, ok, reports, time.perf_counter() - t0,
+        return FilterResult(u, u_nom, self.mode, status, True, reports, time.perf_counter() - t0,
                             iterations, scaled_by, reason)
 
     def _fail(
