@@ -8,7 +8,7 @@ The service loop, the demos and the benchmarks all drive it through
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -28,16 +28,14 @@ from vscbf_service.kinematics import FlangeState, UR3Kinematics
 from vscbf_service.safety_filter import ConstraintReport, FilterResult, ObstacleRow, SafetyFilter
 
 
-@dataclass(frozen=True)
-class PointMeasurement:
+class PointMeasurement(NamedTuple):
     """A tracked point as perception sees it: pixel y [px] and metric depth ᶜz [m]."""
 
     y_px: np.ndarray
     depth_m: float
 
 
-@dataclass(frozen=True)
-class ControlStep:
+class ControlStep(NamedTuple):
     """Everything one cycle computed, for the robot driver and for telemetry.
 
     ``u`` is the joint-velocity command to send [rad/s]; zero whenever ``ok`` is
@@ -59,7 +57,7 @@ class ControlStep:
     scaled_by: float
     slack: float
     target: EstimatorStatus | None
-    obstacles: Mapping[str, EstimatorStatus] = field(default_factory=dict)
+    obstacles: Mapping[str, EstimatorStatus]
 
     @property
     def h(self) -> dict[str, float]:

@@ -26,7 +26,7 @@ if that increases det R.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -35,8 +35,7 @@ from vscbf_service.errors import MeasurementError
 from vscbf_service.intervals import IntervalArray
 
 
-@dataclass(frozen=True)
-class EstimatorStatus:
+class EstimatorStatus(NamedTuple):
     """What an estimator reports after an update.
 
     ``residual_px``: RMS over the memory of the pixel part of e_j / ᶜz_j [px];

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import osqp
@@ -43,8 +43,7 @@ _CHECK_TOL = 1e-9  # [m/s] an exact row counts as met down to this margin
 _OSQP_EXTRA: dict[str, object] = {}
 
 
-@dataclass(frozen=True)
-class ObstacleRow:
+class ObstacleRow(NamedTuple):
     """The inputs of one obstacle's CBF row: measurement and estimate."""
 
     name: str
@@ -52,8 +51,7 @@ class ObstacleRow:
     theta_hat: np.ndarray
 
 
-@dataclass(frozen=True)
-class ConstraintReport:
+class ConstraintReport(NamedTuple):
     """One obstacle's row after the solve.
 
     ``h``: the barrier [m]; ``margin``: left side minus right side of the mode's row
@@ -70,8 +68,7 @@ class ConstraintReport:
     bound: float
 
 
-@dataclass(frozen=True)
-class FilterResult:
+class FilterResult(NamedTuple):
     """The filter's output for one cycle."""
 
     u: np.ndarray
@@ -169,6 +166,8 @@ class SafetyFilter:
         self._P_dense[self._islack, self._islack] = 2.0 * np.eye(m)
         self._p_diag_idx = np.arange(self.nx)
         P_csc.data = self._P_dense[self._p_gather]
+        self._two_eye = 2.0 * np.eye(n)
+        self._tau_diag = np.arange(self._itau.start, self._itau.stop)
         self._q = np.zeros(self.nx)
         self._slack_sigma = 1.0 / float(np.sqrt(cfg.slack_weight))
         self._l = np.full(self.nc, -_INF)
@@ -250,24 +249,28 @@ class SafetyFilter:
         if k == 0:
             empty = np.zeros((0, self.n))
             return np.zeros(0), empty, np.zeros((0, _N_TAU)), empty, np.zeros(0)
-        y = np.array([r.measurement.center_px for r in rows], dtype=float)
-        radius = np.array([r.measurement.radius_px for r in rows], dtype=float)
-        z_min = np.array([r.measurement.min_depth_m for r in rows], dtype=float)
-        z_pt = np.array([r.measurement.point_depth_m for r in rows], dtype=float)
-        if (
-            y.shape != (k, 2) or not np.isfinite(y).all() or not np.isfinite(radius).all()
-            or not (radius >= 0).all() or not (z_min > 0).all() or not (z_pt > 0).all()
-            or not np.isfinite(z_min).all() or not np.isfinite(z_pt).all()
-        ):
-            for r in rows:  # name the offending obstacle
+        try:
+            data = np.array(
+                [(m.center_px[0], m.center_px[1], m.radius_px, m.min_depth_m, m.point_depth_m)
+                 for m in (r.measurement for r in rows)],
+                dtype=float,
+            )
+        except (TypeError, ValueError, IndexError):
+            data = np.full((k, 5), np.nan)
+        # finite everything, radius >= 0, depths > 0; otherwise name the offending obstacle
+        if not (np.isfinite(data).all() and (data[:, 2] >= 0.0).all() and (data[:, 3:] > 0.0).all()):
+            for r in rows:
                 r.measurement.checked(r.name)
+        y = data[:, :2]
+        z_pt = data[:, 4]
         d = y - self.y_xi
-        h = lam * (np.einsum("ij,ij->i", d, d) - radius**2) + (z_min - cfg.d_s_m)
+        du, dv = d[:, 0], d[:, 1]
+        h = lam * (du * du + dv * dv - data[:, 2] ** 2) + (data[:, 3] - cfg.d_s_m)
         kk = 2.0 * lam / z_pt
         c = np.empty((k, 3))
-        c[:, 0] = kk * d[:, 0]
-        c[:, 1] = kk * d[:, 1]
-        c[:, 2] = 1.0 - kk * np.einsum("ij,ij->i", d, y)
+        c[:, 0] = kk * du
+        c[:, 1] = kk * dv
+        c[:, 2] = 1.0 - kk * (du * y[:, 0] + dv * y[:, 1])
         exact_lin = (c @ self._mid3) @ P
         beta = (np.abs(c) @ self._half3)[:, :_N_TAU]
         if self.mode == "paper":
@@ -314,11 +317,11 @@ class SafetyFilter:
             upper[self._r_tau_plus] = _INF
             M = P12.T @ P12
             eps = 1.0 / max(1.0, float(np.trace(M)))
-            Pd[iu, iu] = 2.0 * np.eye(self.n) - eps * M
-            Pd[itau, itau] = eps * np.eye(_N_TAU)
+            Pd[iu, iu] = self._two_eye - eps * M
+            Pd[self._tau_diag, self._tau_diag] = eps
         else:
-            Pd[iu, iu] = 2.0 * np.eye(self.n)
-            Pd[itau, itau] = np.eye(_N_TAU)
+            Pd[iu, iu] = self._two_eye
+            Pd[self._tau_diag, self._tau_diag] = 1.0
             A[self._r_tau_minus, iu] = 0.0
             A[self._r_tau_plus, iu] = 0.0
             upper[self._r_tau_minus] = 0.0
