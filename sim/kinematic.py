@@ -267,10 +267,36 @@ def place_obstacles_on_path(
     return dataclasses.replace(scenario, obstacles=tuple(obstacles))
 
 
+def corner_camera(bounds: CameraBoundsConfig, corner: int) -> cm.CameraTruth:
+    """The camera at corner ``corner`` (0..1023) of the physical box.
+
+    Bit i picks lo (0) or hi (1) for fx, fy, cx, cy, mount x, y, z, roll, pitch, yaw.
+    """
+    bits = [(corner >> i) & 1 for i in range(10)]
+    ivs = [bounds.fx_px, bounds.fy_px, bounds.cx_px, bounds.cy_px, *bounds.mount_xyz_m, *bounds.mount_rpy_rad]
+    v = [iv[b] for iv, b in zip(ivs, bits, strict=True)]
+    return cm.CameraTruth(v[0], v[1], v[2], v[3], np.array(v[4:7]), np.array(v[7:10]))
+
+
+def scenario_for_camera(
+    cfg: VscbfConfig, camera: cm.CameraTruth, *, with_obstacles: bool = True,
+    kinematics: UR3Kinematics | None = None,
+) -> KinematicScenario:
+    """The kinematic proof's task for a given true camera: servo the target to y_d1.
+
+    The target lies where every camera in the box sees it from the start pose; with
+    obstacles, two are placed across the unfiltered path (:func:`place_obstacles_on_path`).
+    """
+    kin = kinematics if kinematics is not None else UR3Kinematics(cfg.robot.flange_frame)
+    target = np.array([-0.385, -0.135, 0.0])
+    scenario = KinematicScenario(camera, Q_START.copy(), target, np.array([461.0, 460.0]))
+    return place_obstacles_on_path(cfg, scenario, kinematics=kin) if with_obstacles else scenario
+
+
 def default_scenario(
     cfg: VscbfConfig, seed: int | None = 0, *, with_obstacles: bool = True
 ) -> KinematicScenario:
-    """The kinematic proof's scenario: a miscalibrated camera (seeded), grasp-like goal.
+    """The kinematic proof's scenario with a camera drawn from the box (seeded).
 
     ``seed=None`` uses the nominal camera as the truth.
     """
@@ -278,7 +304,4 @@ def default_scenario(
         camera = cm.CameraTruth.from_config(cfg.camera.nominal)
     else:
         camera = sample_camera(cfg.camera.bounds, np.random.default_rng(seed))
-    kin = UR3Kinematics(cfg.robot.flange_frame)
-    target = np.array([-0.42, -0.20, 0.0])
-    scenario = KinematicScenario(camera, Q_START.copy(), target, np.array([461.0, 460.0]))
-    return place_obstacles_on_path(cfg, scenario, kinematics=kin) if with_obstacles else scenario
+    return scenario_for_camera(cfg, camera, with_obstacles=with_obstacles)

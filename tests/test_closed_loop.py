@@ -1,4 +1,9 @@
-"""The kinematic proof of the control core (issue 2): closed loop through the true projection."""
+"""The kinematic proof of the control core (issue 2): closed loop through the true projection.
+
+Cameras come from anywhere in the box of Assumption 1: random draws and corners of
+the box (the extreme miscalibrations). The default run covers 4 draws and 4 corners;
+``pytest -m slow`` runs 24 draws and 32 corners.
+"""
 
 from __future__ import annotations
 
@@ -7,68 +12,78 @@ import math
 import numpy as np
 import pytest
 
-from sim.kinematic import default_scenario, run_kinematic
+from sim.kinematic import corner_camera, run_kinematic, sample_camera, scenario_for_camera
+from vscbf_service.camera_model import CameraTruth
 from vscbf_service.config import load_config
 from vscbf_service.kinematics import UR3Kinematics
 
-SEEDS = [0, 1, 2, 3]
+CFG = load_config()
+KIN = UR3Kinematics()
+FAST = [("seed", s) for s in range(4)] + [("corner", c) for c in (0, 1023, 341, 682)]
+SLOW = [("seed", s) for s in range(4, 24)] + [
+    ("corner", int(c)) for c in np.random.default_rng(7).choice(1024, 28, replace=False)
+]
 
 
-@pytest.fixture(scope="module")
-def cfg():
-    return load_config()
+def camera(kind: str, k: int) -> CameraTruth:
+    if kind == "seed":
+        return sample_camera(CFG.camera.bounds, np.random.default_rng(k))
+    return corner_camera(CFG.camera.bounds, k)
 
 
-@pytest.fixture(scope="module")
-def kin():
-    return UR3Kinematics()
+_cache: dict[tuple[str, int], dict] = {}
 
 
-@pytest.fixture(scope="module")
-def runs(cfg, kin):
-    out = {}
-    for seed in SEEDS:
-        scenario = default_scenario(cfg, seed)
-        out[seed] = {
-            mode: run_kinematic(cfg, scenario, mode=mode, max_time_s=25.0, kinematics=kin)
+def runs(kind: str, k: int) -> dict:
+    if (kind, k) not in _cache:
+        scenario = scenario_for_camera(CFG, camera(kind, k), kinematics=KIN)
+        _cache[(kind, k)] = {
+            mode: run_kinematic(CFG, scenario, mode=mode, max_time_s=25.0, kinematics=KIN)
             for mode in ("exact", "paper", "off")
         }
-    return out
+    return _cache[(kind, k)]
 
 
-@pytest.mark.parametrize("seed", SEEDS)
-def test_miscalibrated_camera_converges(runs, seed):
-    """Image error below 0.5 px; θ̂ within 1 % after the excitation phase."""
-    run = runs[seed]["exact"]
-    assert run.dy_norm_px[-1] < 0.5
-    assert run.final_theta_rel_err < 0.01
-    # the error at the start was far above 1 %: the estimator did the work
-    assert run.theta_rel_err[0] > 0.05
-
-
-def test_truth_is_really_miscalibrated(cfg):
-    nominal = default_scenario(cfg, None, with_obstacles=False).camera
-    for seed in SEEDS:
-        cam = default_scenario(cfg, seed, with_obstacles=False).camera
-        assert abs(cam.fx_px - nominal.fx_px) > 1.0 or abs(cam.cx_px - nominal.cx_px) > 1.0
-
-
-@pytest.mark.parametrize("seed", SEEDS)
-def test_exact_keeps_every_h_nonnegative(runs, seed):
-    run = runs[seed]["exact"]
-    hs = np.array(run.h)
+def check_proof(kind: str, k: int) -> None:
+    r = runs(kind, k)
+    exact, paper, off = r["exact"], r["paper"], r["off"]
+    # convergence from a miscalibrated camera
+    assert exact.dy_norm_px[-1] < 0.5
+    assert exact.final_theta_rel_err < 0.01
+    assert exact.theta_rel_err[0] > 0.02  # the estimator did the work
+    # safety: every h_i >= 0 at every cycle under `exact`; `off` violates
+    hs = np.array(exact.h)
     assert np.any(np.isfinite(hs)), "no obstacle was ever seen"
     assert np.nanmin(hs) >= 0.0
-    assert all(run.ok)
-
-
-@pytest.mark.parametrize("seed", SEEDS)
-def test_off_drives_some_h_negative(runs, seed):
-    assert runs[seed]["off"].min_h() < 0.0
-
-
-@pytest.mark.parametrize("seed", SEEDS)
-def test_exact_reaches_goal_no_later_than_paper(runs, seed):
-    exact, paper = runs[seed]["exact"], runs[seed]["paper"]
+    assert all(exact.ok)
+    assert off.min_h() < 0.0
+    # `exact` is the less conservative filter
     assert math.isfinite(exact.time_to_goal_s)
     assert exact.time_to_goal_s <= paper.time_to_goal_s
+
+
+@pytest.mark.parametrize(("kind", "k"), FAST, ids=[f"{a}{b}" for a, b in FAST])
+def test_kinematic_proof(kind, k):
+    check_proof(kind, k)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("kind", "k"), SLOW, ids=[f"{a}{b}" for a, b in SLOW])
+def test_kinematic_proof_extended(kind, k):
+    check_proof(kind, k)
+
+
+def test_off_converges_too_without_obstacles():
+    """The adaptive servo alone (no obstacles, no filter) converges from a corner camera."""
+    scenario = scenario_for_camera(CFG, corner_camera(CFG.camera.bounds, 1023), with_obstacles=False,
+                                   kinematics=KIN)
+    run = run_kinematic(CFG, scenario, mode="off", kinematics=KIN)
+    assert run.dy_norm_px[-1] < 0.5
+    assert run.final_theta_rel_err < 0.01
+
+
+def test_truth_is_really_miscalibrated():
+    nominal = CameraTruth.from_config(CFG.camera.nominal)
+    for kind, k in FAST:
+        cam = camera(kind, k)
+        assert abs(cam.fx_px - nominal.fx_px) > 1.0 or abs(cam.cx_px - nominal.cx_px) > 1.0

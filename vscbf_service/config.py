@@ -182,7 +182,7 @@ class EstimatorConfig:
     #: K (3x3), weight of the sample errors e_j ∈ R³
     K: Gain = _gain(3, (1.0, 1.0, 4.0e5))
     #: Γ = gamma * diag(1 / s_k²) with s_k the box width of θ_k ("box"), or gamma * I ("none")
-    gamma: float = 0.001
+    gamma: float = 0.0002
     scaling: Literal["box", "none"] = "box"
     #: a pose must bring at least this much new information (leverage) to enter the memory
     min_leverage: float = 0.05
@@ -241,7 +241,7 @@ class LoopConfig:
     #: duration of the excitation phase that fills the estimators' memories [s]
     excitation_s: float = 4.0
     #: joint amplitude of the excitation motions [rad]
-    excitation_amplitude_rad: float = 0.25
+    excitation_amplitude_rad: float = 0.1
 
     def _validate(self, ctx: _Context, key: str) -> None:
         if self.rate_hz <= 0:
