@@ -76,7 +76,7 @@ def bench_control(
     while len(cycle_s) < cycles:
         base = default_scenario(cfg, seed + trials, with_obstacles=False)
         scenario = place_obstacles_on_path(
-            cfg, base, fractions=(0.25, 0.5, 0.75), depth_m=0.2, radius_px=60.0, kinematics=kin
+            cfg, base, fractions=(0.3, 0.6, 0.9), depth_m=0.25, radius_px=60.0, kinematics=kin
         )
         trials += 1
         core = ControlCore(cfg, kin)
