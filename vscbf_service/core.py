@@ -135,8 +135,11 @@ class ControlCore:
         if target is not None:
             check_measurement(target.y_px, target.depth_m, self.image_size_px, "target")
         checked = {name: m.checked(name) for name, m in obstacles.items()}
+        w, h = self.image_size_px
         for name, m in checked.items():
-            check_measurement(m.center_px, m.point_depth_m, self.image_size_px, name)
+            u, v = m.center_px[0], m.center_px[1]  # finite, checked above
+            if not (0.0 <= u <= w - 1 and 0.0 <= v <= h - 1):
+                raise MeasurementError(f"pixel ({u:.1f}, {v:.1f}) is outside the {w}x{h} image", what=name)
         if y_d_px is not None:
             y_d = np.asarray(y_d_px, dtype=float)
             if y_d.shape != (2,) or not np.all(np.isfinite(y_d)):

@@ -164,8 +164,10 @@ class SampleMemory:
             return self._cond[1]
         value = float("inf")
         if self.count >= N_ROW:
-            sv = np.linalg.svd(self.r[: self.count], compute_uv=False)
-            value = float(sv[0] / sv[-1]) if sv[-1] > 1e-12 * sv[0] else float("inf")
+            # singular values of the stack are the square roots of R's eigenvalues
+            ev = np.linalg.eigvalsh(self.R)
+            if ev[0] > 1e-24 * ev[-1] and ev[0] > 0.0:
+                value = math.sqrt(ev[-1] / ev[0])
         self._cond = (self.version, value)
         return value
 
@@ -197,6 +199,8 @@ class AdaptiveEstimator:
         self.memory = SampleMemory(memory_size, min_leverage)
         self.image_size_px = image_size_px
         self._step_cache: tuple[int, float, np.ndarray] | None = None
+        self._affine_cache: tuple[int, float, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
+        self._residual_cache: tuple[int, np.ndarray, np.ndarray] | None = None
         self._last_accepted = False
 
     # -- the pieces of the update, exposed for tests and telemetry ---------------------
@@ -240,6 +244,18 @@ class AdaptiveEstimator:
             return (G @ rhs.reshape(3, N_ROW, 1)).ravel()
         return G @ rhs
 
+    def _affine_step(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(G, GΓ, dt G b): the memory part of the step is θ⁺ = GΓ θ + dt G b (cached)."""
+        cache = self._affine_cache
+        if cache is not None and cache[0] == self.memory.version and cache[1] == dt:
+            return cache[2]
+        G = self._step_matrix(dt)
+        b = self.memory.data_term(self.K)
+        GG = G * (self.gamma.reshape(3, 1, N_ROW) if G.ndim == 3 else self.gamma[None, :])
+        out = (G, GG, self._apply_step(G, dt * b))
+        self._affine_cache = (self.memory.version, dt, out)
+        return out
+
     # -- one cycle ----------------------------------------------------------------------
 
     def update(
@@ -281,10 +297,10 @@ class AdaptiveEstimator:
         """:meth:`update` for inputs the caller has already validated (the control core)."""
         s = np.array([depth_m * y[0], depth_m * y[1], depth_m])
         accepted = self.memory.offer(r, s)
-        rhs = self.gamma * self.theta + dt_s * self.memory.data_term(self.K)
+        G, GG, c = self._affine_step(dt_s)
+        theta = self._apply_step(GG, self.theta) + c
         if servo_term is not None:
-            rhs += dt_s * servo_term
-        theta = self._apply_step(self._step_matrix(dt_s), rhs)
+            theta += self._apply_step(G, dt_s * servo_term)
         self.theta = np.minimum(np.maximum(theta, self.box.lo), self.box.hi)
         self._last_accepted = accepted
         return self.status()
@@ -294,7 +310,11 @@ class AdaptiveEstimator:
         m = self.memory
         if m.count:
             k = m.count
-            e = (m.s[:k, :2] - m.r[:k] @ self.theta.reshape(3, N_ROW)[:2].T) / m.s[:k, 2:3]
+            cache = self._residual_cache
+            if cache is None or cache[0] != m.version:
+                inv_z = 1.0 / m.s[:k, 2:3]
+                cache = self._residual_cache = (m.version, m.s[:k, :2] * inv_z, m.r[:k] * inv_z)
+            e = cache[1] - cache[2] @ self.theta.reshape(3, N_ROW)[:2].T
             flat = e.ravel()
             residual = math.sqrt(float(flat @ flat) / k)
         else:
