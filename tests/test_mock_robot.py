@@ -8,7 +8,9 @@ import socket
 import struct
 import time
 
+import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from drivers.robot import RobotMode, RuntimeState, SafetyMode
 from drivers.rtde import protocol
@@ -24,8 +26,9 @@ from drivers.rtde.protocol import (
 )
 from drivers.rtde.secondary import send_script
 from sim.mock_robot import KinematicBackend, MockRobot, MockRobotConfig
-from sim.mock_robot.cli import build_parser, config_from_args
-from sim.mock_robot.ur3_dh import tcp_pose
+from sim.mock_robot.cli import build_parser, config_from_args, register
+from sim.mock_robot.pose import TCPPoseModel
+from vscbf_service.kinematics import UR3Kinematics
 
 HOST = "127.0.0.1"
 
@@ -490,12 +493,29 @@ def test_dashboard_commands():
 # --------------------------------------------------------------------------- misc
 
 
-def test_tcp_pose_matches_the_dh_model_at_home():
-    # home: upright shoulder, elbow back; flange position from the DH chain by hand
-    x, y, z, *_ = tcp_pose((0.0, -math.pi / 2, 0.0, -math.pi / 2, 0.0, 0.0))
-    assert z == pytest.approx(0.1519 + 0.24365 + 0.21325 + 0.08535, abs=1e-9)
-    assert x == pytest.approx(0.0, abs=1e-9)
-    assert y == pytest.approx(-(0.11235 + 0.0819), abs=1e-9)
+def test_tcp_pose_is_pinocchios_flange_pose_as_position_and_rotation_vector():
+    pose = TCPPoseModel()
+    kin = UR3Kinematics()
+    rng = np.random.default_rng(0)
+    for q in [np.zeros(6), np.array([0.0, -math.pi / 2, 0.0, -math.pi / 2, 0.0, 0.0]),
+              *rng.uniform(-math.pi, math.pi, (5, 6))]:
+        x, y, z, rx, ry, rz = pose(q)
+        R, p = kin.flange_pose(q)
+        np.testing.assert_allclose((x, y, z), p, atol=1e-12)
+        rotvec = np.array((rx, ry, rz))
+        assert np.linalg.norm(rotvec) <= math.pi + 1e-9  # UR: angle in [0, π]
+        np.testing.assert_allclose(Rotation.from_rotvec(rotvec).as_matrix(), R, atol=1e-9)
+    # upright arm (UR "zero" with the shoulder lifted): the flange straight above the base
+    x, y, z, *_ = pose((0.0, -math.pi / 2, 0.0, -math.pi / 2, 0.0, 0.0))
+    assert z == pytest.approx(0.1519 + 0.24365 + 0.21325 + 0.08535, abs=1e-6)
+    assert x == pytest.approx(0.0, abs=1e-6)
+    assert y == pytest.approx(-(0.11235 + 0.0819), abs=1e-6)
+
+
+def test_kinematic_backend_reports_the_pinocchio_tcp_pose(lockstep):
+    state = lockstep.step().values
+    _, p = UR3Kinematics().flange_pose(np.array(state["actual_q"]))
+    np.testing.assert_allclose(state["actual_TCP_pose"][:3], p, atol=1e-12)
 
 
 def test_cli_defaults_bind_loopback_and_standard_ports():
@@ -504,3 +524,21 @@ def test_cli_defaults_bind_loopback_and_standard_ports():
     assert (cfg.rtde_port, cfg.secondary_port, cfg.dashboard_port) == (30004, 30002, 29999)
     cfg = config_from_args(build_parser().parse_args(["--cb3", "--lockstep", "--rtde-port", "0"]))
     assert cfg.cb3 and cfg.lockstep and cfg.rtde_port == 0
+    args = build_parser().parse_args([])
+    assert args.backend == "mujoco" and args.scene is None
+    args = build_parser().parse_args(["--backend", "kinematic"])
+    assert args.backend == "kinematic"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--backend", "gazebo"])
+
+
+def test_register_adds_the_mock_robot_subcommand():
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="vscbf")
+    sub = parser.add_subparsers(dest="command", required=True)
+    register(sub)
+    args = parser.parse_args(["mock-robot", "--backend", "kinematic", "--cb3", "--rtde-port", "0"])
+    assert args.command == "mock-robot" and callable(args.func)
+    cfg = config_from_args(args)
+    assert cfg.cb3 and cfg.rtde_port == 0 and cfg.host == "127.0.0.1"

@@ -250,6 +250,77 @@ class LoopConfig:
             raise ctx.error(f"{key}.excitation_s", f"must be >= 0, got {self.excitation_s}")
 
 
+#: the largest speedj acceleration a command may ask for [rad/s²] (drivers.robot.DEFAULT_MAX_ACCEL_RAD_S2)
+_MAX_SPEEDJ_ACCEL_RAD_S2 = 15.0
+#: the longest a speedj may run [s] (drivers.robot.DEFAULT_MAX_COMMAND_TIME_S)
+_MAX_SPEEDJ_TIME_S = 0.5
+#: the most often the control program's watchdog may demand an input [Hz]; the client
+#: feeds it at least every 20 ms
+_MAX_WATCHDOG_HZ = 40.0
+
+
+@dataclass(frozen=True)
+class RtdeConfig:
+    """The UR controller over RTDE (``drivers.rtde.RTDEClient.from_config``).
+
+    ``register_base`` puts the control program's registers (base .. base + 7) in the
+    fieldbus range (0) or the external-client range (24, the default); see
+    ``drivers.rtde.control_script``.
+    """
+
+    host: str = "127.0.0.1"
+    rtde_port: int = 30004
+    #: the secondary interface that the control program is sent to
+    secondary_port: int = 30002
+    dashboard_port: int = 29999
+    #: RTDE output rate [Hz]; 0 takes the controller's (500 e-Series, 125 CB3)
+    frequency_hz: float = 0.0
+    register_base: int = 24
+    #: the stream counts as stalled after two periods plus this margin [s]
+    stall_margin_s: float = 0.1
+    #: the acceleration a of every speedj(qd, a, t) [rad/s²]
+    speedj_acceleration_rad_s2: float = 1.4
+    #: the time t of every speedj: without a newer command the arm decelerates after t [s]
+    speedj_time_s: float = 0.1
+    #: the least rate at which the client must write, or the program stops the arm [Hz]
+    watchdog_hz: float = 10.0
+
+    def _validate(self, ctx: _Context, key: str) -> None:
+        if not self.host:
+            raise ctx.error(f"{key}.host", "must be a host name or address, got ''")
+        for name in ("rtde_port", "secondary_port", "dashboard_port"):
+            port = getattr(self, name)
+            if not 1 <= port <= 65535:
+                raise ctx.error(f"{key}.{name}", f"must be a TCP port in [1, 65535], got {port}")
+        if not (self.frequency_hz == 0 or 0 < self.frequency_hz <= 500):
+            raise ctx.error(
+                f"{key}.frequency_hz",
+                f"must be 0 (the controller's rate) or in (0, 500] Hz, got {self.frequency_hz}",
+            )
+        base = self.register_base
+        if base not in (0, 24) or base + 7 > 47:
+            raise ctx.error(
+                f"{key}.register_base",
+                f"must be 0 (fieldbus range 0–23) or 24 (external-client range 24–47), so that"
+                f" registers base..base+7 fit in one range; got {base}",
+            )
+        if self.stall_margin_s < 0:
+            raise ctx.error(f"{key}.stall_margin_s", f"must be >= 0, got {self.stall_margin_s}")
+        if not 0 < self.speedj_acceleration_rad_s2 <= _MAX_SPEEDJ_ACCEL_RAD_S2:
+            raise ctx.error(
+                f"{key}.speedj_acceleration_rad_s2",
+                f"must be in (0, {_MAX_SPEEDJ_ACCEL_RAD_S2}], got {self.speedj_acceleration_rad_s2}",
+            )
+        if not 0 < self.speedj_time_s <= _MAX_SPEEDJ_TIME_S:
+            raise ctx.error(
+                f"{key}.speedj_time_s", f"must be in (0, {_MAX_SPEEDJ_TIME_S}], got {self.speedj_time_s}"
+            )
+        if not 0 < self.watchdog_hz <= _MAX_WATCHDOG_HZ:
+            raise ctx.error(
+                f"{key}.watchdog_hz", f"must be in (0, {_MAX_WATCHDOG_HZ}], got {self.watchdog_hz}"
+            )
+
+
 @dataclass(frozen=True)
 class VscbfConfig:
     """The root of a vscbf configuration file."""
@@ -261,6 +332,7 @@ class VscbfConfig:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
+    rtde: RtdeConfig = field(default_factory=RtdeConfig)
 
 
 # --------------------------------------------------------------------------- loading

@@ -18,7 +18,7 @@ import socket
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from drivers.robot import CommandLimits, CommandRefusedError, RobotInterface, RobotState
 from drivers.rtde import protocol
@@ -38,7 +38,10 @@ from drivers.rtde.protocol import (
     Recipe,
 )
 from drivers.rtde.secondary import SECONDARY_PORT, send_script
-from vscbf_service.errors import ProtocolError, RobotConnectionError
+from vscbf_service.errors import ConfigError, ProtocolError, RobotConnectionError
+
+if TYPE_CHECKING:  # the configuration (numpy) is not needed at run time
+    from vscbf_service.config import VscbfConfig
 
 RTDE_PORT = 30004
 _log = logging.getLogger(__name__)
@@ -69,8 +72,8 @@ class RTDEInUseError(RobotConnectionError):
             " range 24–47, which fieldbuses do not use"
             if registers.base < 24
             else f"another RTDE client (e.g. ur_rtde with upper-range registers, or a URCap)"
-            f" holds registers {registers.base}–{registers.base + 7}; stop it or choose another"
-            " rtde.register_base in 24–40"
+            f" holds registers {registers.base}–{registers.base + 7}; stop it, or set"
+            " rtde.register_base to 0 if no fieldbus uses registers 0–7"
         )
         super().__init__(f"RTDE inputs already in use: {', '.join(names)}; {hint}")
 
@@ -83,7 +86,10 @@ class RTDEClientConfig:
     to two periods to decide that the stream stalled [s]; ``connect_timeout_s`` bounds
     every handshake step [s]; ``program_timeout_s`` bounds the wait for the control
     program to report ready [s]; ``keepalive_s`` is the longest gap between two input
-    packages, which feed the program's watchdog [s].
+    packages, which feed the program's watchdog [s]. ``speedj_acceleration_rad_s2``
+    [rad/s²] and ``speedj_time_s`` [s] are the ``a`` and ``t`` that the service passes
+    to every :meth:`RTDEClient.speedj` (carried here from ``[rtde]``; the client itself
+    does not use them).
     """
 
     host: str = "127.0.0.1"
@@ -98,8 +104,15 @@ class RTDEClientConfig:
     watchdog_min_hz: float = 10.0
     keepalive_s: float = 0.02
     gripper_output: int = 0
+    speedj_acceleration_rad_s2: float = 1.4
+    speedj_time_s: float = 0.1
 
     def __post_init__(self) -> None:
+        if not (self.speedj_acceleration_rad_s2 > 0 and self.speedj_time_s > 0):
+            raise ValueError(
+                "speedj_acceleration_rad_s2 and speedj_time_s must be > 0, got"
+                f" {self.speedj_acceleration_rad_s2} and {self.speedj_time_s}"
+            )
         if self.frequency_hz is not None and not 0 < self.frequency_hz <= 500:
             raise ValueError(f"frequency_hz must be in (0, 500], got {self.frequency_hz}")
         if not self.stall_margin_s >= 0:
@@ -143,6 +156,53 @@ class RTDEClient(RobotInterface):
         self._gripper_closed = False
         self._last_send_s = 0.0
         self.packages_received = 0
+
+    @classmethod
+    def from_config(cls, cfg: VscbfConfig) -> RTDEClient:
+        """Build a client from the ``[rtde]`` section, limited to ``robot.operating_speed_limits_rad_s``.
+
+        The command limits are the operating speed limits [rad/s] with the default
+        acceleration and time limits; ``rtde.speedj_acceleration_rad_s2`` and
+        ``rtde.speedj_time_s``, the values that the service passes to every
+        :meth:`speedj`, are checked against them here, so that a configuration whose
+        commands would all be refused fails now and names its key. Raises
+        :class:`~vscbf_service.errors.ConfigError`.
+        """
+        r = cfg.rtde
+        limits = CommandLimits(speed_limits_rad_s=tuple(cfg.robot.operating_speed_limits_rad_s))
+        if r.speedj_acceleration_rad_s2 > limits.max_accel_rad_s2:
+            raise ConfigError(
+                f"{r.speedj_acceleration_rad_s2} exceeds the command limit {limits.max_accel_rad_s2} rad/s²",
+                key="rtde.speedj_acceleration_rad_s2",
+            )
+        if r.speedj_time_s > limits.max_time_s:
+            raise ConfigError(
+                f"{r.speedj_time_s} exceeds the command limit {limits.max_time_s} s", key="rtde.speedj_time_s"
+            )
+        loop_period_s = 1.0 / cfg.loop.rate_hz
+        if r.speedj_time_s < loop_period_s:
+            raise ConfigError(
+                f"{r.speedj_time_s} s is shorter than the loop period {loop_period_s:.4g} s"
+                " (loop.rate_hz): the arm would stop between two commands",
+                key="rtde.speedj_time_s",
+            )
+        try:
+            config = RTDEClientConfig(
+                host=r.host,
+                port=r.rtde_port,
+                secondary_port=r.secondary_port,
+                frequency_hz=r.frequency_hz if r.frequency_hz > 0 else None,
+                registers=RegisterMap(r.register_base),
+                stall_margin_s=r.stall_margin_s,
+                watchdog_min_hz=r.watchdog_hz,
+                # feed the watchdog at least four times per period it allows
+                keepalive_s=min(0.02, 0.25 / r.watchdog_hz),
+                speedj_acceleration_rad_s2=r.speedj_acceleration_rad_s2,
+                speedj_time_s=r.speedj_time_s,
+            )
+        except ValueError as error:
+            raise ConfigError(str(error), key="rtde") from error
+        return cls(config, limits)
 
     # ------------------------------------------------------------------ lifecycle
 

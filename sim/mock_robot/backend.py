@@ -1,9 +1,10 @@
 """The robot backend behind the mock controller: what moves when the program commands.
 
 A backend is a joint-space plant stepped by the controller at its motion rate. The
-controller owns modes, safety and the program; the backend owns the joints. The
-kinematic backend (``sim.mock_robot.kinematic``) is the default; a MuJoCo scene plugs
-in by implementing the same four methods.
+controller owns modes, safety and the program; the backend owns the joints. Two
+implement it: the kinematic backend (``sim.mock_robot.kinematic``, the in-process
+default: light, for tests) and the MuJoCo backend (``sim.mock_robot.mujoco_backend``,
+the scene's UR3 and gripper; the command line's default).
 """
 
 from __future__ import annotations

@@ -1,4 +1,21 @@
-"""Command line of the mock robot: ``vscbf mock-robot`` / ``vscbf-mock-robot``."""
+"""Command line of the mock robot: ``vscbf mock-robot`` / ``vscbf-mock-robot``.
+
+:func:`register` adds the ``mock-robot`` subcommand to the project's ``vscbf``
+parser; :func:`main` is the ``vscbf-mock-robot`` console script. Both run
+:func:`run`.
+
+Backends: ``mujoco`` (default) is the scene's UR3 and gripper in MuJoCo
+(``--scene``, default ``paper``); ``kinematic`` integrates the joint speeds, without
+physics or gripper.
+
+Lockstep from the command line: nothing drives :meth:`MockRobot.step` from outside,
+so the loop steps only while at least one RTDE client is synchronised (started), and
+then as fast as it can, on one core; with no client it idles. Its controller clock
+then runs ahead of the wall clock, and the control program's watchdog counts
+controller time: a client that writes at wall-clock rate sees its program stopped by
+the watchdog. Lockstep is for in-process tests and for read-only stress of the
+stream; run in real time (the default) for a client that commands the arm.
+"""
 
 from __future__ import annotations
 
@@ -6,17 +23,26 @@ import argparse
 import logging
 import signal
 import threading
+from collections.abc import Callable
 from types import FrameType
 
+from sim.mock_robot.backend import RobotBackend
+from sim.mock_robot.kinematic import KinematicBackend
 from sim.mock_robot.server import MockRobot, MockRobotConfig
+from vscbf_service.errors import VscbfError
+
+PROG = "vscbf-mock-robot"
+DESCRIPTION = "A URSim-like mock UR3: RTDE, secondary/real-time script ports, dashboard."
+BACKENDS = ("mujoco", "kinematic")
+#: ticks per lockstep batch from the command line (0.1 s at 500 Hz)
+_LOCKSTEP_BATCH = 50
+#: how often an idle lockstep loop looks for a client [s]
+_LOCKSTEP_IDLE_POLL_S = 0.02
+_log = logging.getLogger("vscbf.mock_robot")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """Build the argument parser (exposed so that the project CLI can embed it)."""
-    parser = argparse.ArgumentParser(
-        prog="vscbf-mock-robot",
-        description="A URSim-like mock UR3: RTDE, secondary/real-time script ports, dashboard.",
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the mock robot's options to ``parser``."""
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     parser.add_argument("--rtde-port", type=int, default=30004)
     parser.add_argument("--secondary-port", type=int, default=30002)
@@ -24,10 +50,21 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--dashboard-port", type=int, default=29999)
     parser.add_argument("--cb3", action="store_true", help="CB3 controller: 125 Hz, software 3.15")
     parser.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="mujoco",
+        help="mujoco: the scene's UR3 and gripper in MuJoCo (default); kinematic: integrated joint speeds",
+    )
+    parser.add_argument(
+        "--scene",
+        default=None,
+        help="scene of the mujoco backend: a bundled name or a .toml path (default paper)",
+    )
+    parser.add_argument(
         "--lockstep",
         action="store_true",
         help="tick only when stepped (in-process use); from the command line the loop then"
-        " steps as fast as it can",
+        " steps flat out (one core) while an RTDE client streams, and idles otherwise",
     )
     parser.add_argument(
         "--start-running",
@@ -35,6 +72,24 @@ def build_parser() -> argparse.ArgumentParser:
         help="start powered on with brakes released (default: powered off, as URSim)",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG level")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the stand-alone argument parser of ``vscbf-mock-robot``."""
+    parser = argparse.ArgumentParser(prog=PROG, description=DESCRIPTION)
+    add_arguments(parser)
+    return parser
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
+    """Add the ``mock-robot`` subcommand to a ``vscbf`` parser's subparsers.
+
+    The subcommand sets ``func``: the project CLI calls ``args.func(args)``, which
+    returns the exit status.
+    """
+    parser = subparsers.add_parser("mock-robot", help="a URSim-like mock UR3", description=DESCRIPTION)
+    add_arguments(parser)
+    parser.set_defaults(func=run)
     return parser
 
 
@@ -52,9 +107,26 @@ def config_from_args(args: argparse.Namespace) -> MockRobotConfig:
     )
 
 
-def main(argv: list[str] | None = None) -> int:
+def backend_factory(args: argparse.Namespace) -> Callable[[], RobotBackend]:
+    """Return what builds the backend that the arguments ask for.
+
+    The scene is loaded here, so that a bad scene fails before any port is bound
+    (raises :class:`~vscbf_service.errors.ConfigError`).
+    """
+    if args.backend == "kinematic":
+        if args.scene is not None:
+            _log.warning("--scene %s is ignored: the kinematic backend has no scene", args.scene)
+        return KinematicBackend
+    from sim.mock_robot.mujoco_backend import MuJoCoBackend
+    from sim.scene import build_model, load_scene
+
+    spec = load_scene(args.scene if args.scene is not None else "paper")
+    model = build_model(spec)
+    return lambda: MuJoCoBackend(spec, model=model)
+
+
+def run(args: argparse.Namespace) -> int:
     """Run the mock robot until SIGINT or SIGTERM; return the exit status."""
-    args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
@@ -68,14 +140,20 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGINT, _on_signal)
         signal.signal(signal.SIGTERM, _on_signal)
     try:
-        robot = MockRobot(config_from_args(args)).start()
+        robot = MockRobot(config_from_args(args), backend_factory(args))
+    except VscbfError as error:
+        _log.error("cannot build the mock robot: %s", error)
+        return 2
+    try:
+        robot.start()
     except OSError as error:
-        logging.getLogger("vscbf.mock_robot").error("cannot start the mock robot: %s", error)
+        robot.stop()  # the servers that did bind
+        _log.error("cannot start the mock robot: %s", error)
         return 1
-    log = logging.getLogger("vscbf.mock_robot")
-    log.info(
-        "mock UR3 (%s, %g Hz%s) on %s: RTDE %d, secondary %d, real-time %d, dashboard %d",
+    _log.info(
+        "mock UR3 (%s, %s backend, %g Hz%s) on %s: RTDE %d, secondary %d, real-time %d, dashboard %d",
         "CB3" if args.cb3 else "e-Series",
+        args.backend,
         robot.controller.version.max_frequency_hz,
         ", lockstep" if args.lockstep else "",
         args.host,
@@ -85,11 +163,32 @@ def main(argv: list[str] | None = None) -> int:
         robot.dashboard_port,
     )
     try:
-        while not stop.is_set():
-            if args.lockstep:
-                robot.step(50)
-            else:
+        if args.lockstep:
+            _run_lockstep(robot, stop)
+        else:
+            while not stop.is_set():
                 stop.wait(0.5)
     finally:
         robot.stop()
     return 0
+
+
+def _run_lockstep(robot: MockRobot, stop: threading.Event) -> None:
+    """Step flat out while an RTDE client streams; idle otherwise."""
+    stepping = False
+    while not stop.is_set():
+        clients = robot.rtde.streaming_clients if robot.rtde is not None else 0
+        if clients != 0 and not stepping:
+            _log.info("lockstep: %d RTDE client(s) streaming: stepping as fast as possible", clients)
+        elif clients == 0 and stepping:
+            _log.info("lockstep: no RTDE client streaming: idle at %.3f s", robot.controller.time_s)
+        stepping = clients != 0
+        if stepping:
+            robot.step(_LOCKSTEP_BATCH)
+        else:
+            stop.wait(_LOCKSTEP_IDLE_POLL_S)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``vscbf-mock-robot`` console script."""
+    return run(build_parser().parse_args(argv))

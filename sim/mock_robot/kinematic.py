@@ -9,7 +9,7 @@ import numpy as np
 
 from drivers.robot import UR3_SPEED_LIMITS_RAD_S
 from sim.mock_robot.backend import BackendState, RobotBackend
-from sim.mock_robot.ur3_dh import tcp_pose
+from sim.mock_robot.pose import TCPPoseModel
 
 #: a UR3 home pose [rad]: upright arm, tool pointing down
 HOME_Q_RAD: tuple[float, ...] = (0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0)
@@ -23,6 +23,7 @@ class KinematicBackend(RobotBackend):
     ``speed_limits_rad_s`` clamp every target [rad/s], ``max_accel_rad_s2`` clamps the
     commanded acceleration [rad/s²], ``position_limits_rad`` stop a joint at its bound
     and report a violation. ``gripper_closed`` follows tool digital output 0.
+    ``actual_TCP_pose`` comes from ``tcp_pose`` (Pinocchio's UR3 by default).
     """
 
     def __init__(
@@ -31,7 +32,9 @@ class KinematicBackend(RobotBackend):
         speed_limits_rad_s: Sequence[float] = UR3_SPEED_LIMITS_RAD_S,
         max_accel_rad_s2: float = 40.0,
         position_limits_rad: Sequence[tuple[float, float]] = UR3_POSITION_LIMITS_RAD,
+        tcp_pose: TCPPoseModel | None = None,
     ):
+        self._tcp_pose = tcp_pose if tcp_pose is not None else TCPPoseModel()
         self._q = np.array(q0_rad, dtype=float)
         self._qd = np.zeros(6)
         self._target_qd = np.zeros(6)
@@ -102,6 +105,6 @@ class KinematicBackend(RobotBackend):
             qd_rad_s=tuple(float(v) for v in self._qd),
             target_q_rad=q,
             target_qd_rad_s=tuple(float(v) for v in self._target_qd),
-            tcp_pose=tcp_pose(q),
+            tcp_pose=self._tcp_pose(q),
             limit_violation=violation,
         )

@@ -80,6 +80,12 @@ class RTDEServer(ThreadedTCPServer):
 
     # ------------------------------------------------------------------ streaming
 
+    @property
+    def streaming_clients(self) -> int:
+        """How many clients are connected and synchronised (started, not paused)."""
+        with self._lock:
+            return sum(1 for s in self._sessions if s.started and not s.closed)
+
     def publish(self, snapshot: Snapshot) -> None:
         """Send a data package to every started recipe that is due at ``snapshot.time_s``."""
         with self._lock:

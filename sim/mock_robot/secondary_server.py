@@ -4,12 +4,26 @@ A client sends URScript text. A top-level ``def name(): ... end`` block is one
 program; it goes to :meth:`MockController.load_program`, which runs it only if it is
 the project's control program and logs anything else as unsupported. Lines outside a
 program (single commands) are logged as unsupported too: the mock never pretends to
-have run them. The real interfaces also stream robot-state messages; this one sends
-nothing back.
+have run them.
+
+**No state stream.** A real controller streams robot-state messages to every client
+of these ports (the secondary interface a version message and then robot-state
+packages at 10 Hz; the real-time interface its state package at the controller's
+rate). This mock sends nothing back, ever: a client that waits for those messages
+(python-urx, a URScript monitor) waits forever; read the state over RTDE instead.
+``drivers.rtde.secondary.send_script`` only sends (it drains whatever comes, which
+here is nothing).
+
+Because the server only reads, a client that only reads, or never sends, blocks
+neither the server nor other clients; it holds one of the server's client slots
+until it disconnects or the mock stops. A client that sends an endless line or
+program is cut off (:data:`MAX_LINE_CHARS`, :data:`MAX_PROGRAM_LINES`) and logged,
+so that it cannot exhaust memory.
 """
 
 from __future__ import annotations
 
+import codecs
 import logging
 import re
 import socket
@@ -20,6 +34,10 @@ from sim.mock_robot.tcp import ThreadedTCPServer
 _log = logging.getLogger(__name__)
 _DEF_RE = re.compile(r"^(def|sec)\s+\w+\s*\(.*\)\s*:\s*$")
 _END_RE = re.compile(r"^end\s*$")
+#: the longest line the server buffers before it drops the client [characters]
+MAX_LINE_CHARS = 1_000_000
+#: the longest program the server buffers before it drops the client [lines]
+MAX_PROGRAM_LINES = 100_000
 
 
 class ScriptServer(ThreadedTCPServer):
@@ -36,13 +54,15 @@ class ScriptServer(ThreadedTCPServer):
         source = f"{self.name} port {self.port}"
         pending = ""
         program: list[str] | None = None
+        # a character split across two packets must not become two replacement marks
+        decoder = codecs.getincrementaldecoder("utf-8")("replace")
         while not self.stopping:
             data = self.recv(sock)
             if data is None:
                 continue
             if not data:
                 break
-            pending += data.decode("utf-8", "replace")
+            pending += decoder.decode(data)
             *lines, pending = pending.split("\n")
             for line in lines:
                 if program is None:
@@ -55,6 +75,17 @@ class ScriptServer(ThreadedTCPServer):
                     if _END_RE.match(line):  # a top-level end closes the program
                         self.controller.load_program("\n".join(program) + "\n", source)
                         program = None
+            if len(pending) > MAX_LINE_CHARS or (program is not None and len(program) > MAX_PROGRAM_LINES):
+                self._cut_off(source, addr, "a line" if len(pending) > MAX_LINE_CHARS else "a program")
+                return
         rest = "\n".join([*(program or []), pending]).strip()
         if rest:
             self.controller.load_program(rest, f"{source} (incomplete at disconnect)")
+
+    def _cut_off(self, source: str, addr: tuple[str, int], what: str) -> None:
+        message = (
+            f"{source}: {what} from {addr[0]}:{addr[1]} exceeds {MAX_LINE_CHARS} characters"
+            f" / {MAX_PROGRAM_LINES} lines; client dropped, nothing run"
+        )
+        _log.warning("mock controller: %s", message)
+        self.controller.unsupported.append(message)
