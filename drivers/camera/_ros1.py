@@ -1,0 +1,236 @@
+"""Reader of RealSense ROS1 .bag recordings (RealSense Viewer, librealsense up to 2.57).
+
+Layout (librealsense ``src/media/ros/ros_file_format.h``): ``/file_version``;
+per stream ``/device_0/sensor_<s>/<Kind>_<i>/info`` (realsense_msgs/StreamInfo: fps,
+encoding), ``.../info/camera_info`` (sensor_msgs/CameraInfo: K, D, distortion model
+name), ``.../image/data`` (sensor_msgs/Image: ``header.seq`` the frame number,
+``header.stamp`` the device timestamp in ms written as seconds), ``.../image/metadata``;
+``/device_0/sensor_<s>/option/Depth_Units/value`` (std_msgs/Float32) [m]. Chunks may
+be LZ4- or BZ2-compressed (rosbags decompresses both).
+
+librealsense writes a few padding bytes after an Image's data that rosbags' strict
+deserializer refuses, so Image messages are parsed here field by field.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import struct
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from drivers.camera._recording import (
+    OPTION_TOPIC,
+    ROS_ENCODINGS,
+    STREAM_TOPIC,
+    Distortion,
+    RawFrame,
+    Recording,
+    RecordingError,
+    StreamIntrinsics,
+    StreamKind,
+    StreamSpec,
+    f32,
+    unpack_rows,
+)
+
+#: the oldest layout read here (version 2 used /camera/rs_* topics)
+MIN_FILE_VERSION = 3
+
+_U32 = struct.Struct("<I")
+
+
+def _typestore() -> Any:
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS1_NOETIC)
+
+
+class _Cursor:
+    """Little-endian ROS1 field reader that raises :class:`RecordingError` on short data."""
+
+    def __init__(self, path: Path, raw: bytes | memoryview, where: str):
+        self.path, self.raw, self.pos, self.where = path, memoryview(raw), 0, where
+
+    def take(self, n: int) -> memoryview:
+        if n < 0 or self.pos + n > len(self.raw):
+            raise RecordingError(self.path, f"{self.where}: message ends early (truncated or corrupt)")
+        out = self.raw[self.pos : self.pos + n]
+        self.pos += n
+        return out
+
+    def u32(self) -> int:
+        return int(_U32.unpack(self.take(4))[0])
+
+    def u8(self) -> int:
+        return int(self.take(1)[0])
+
+    def string(self) -> str:
+        return bytes(self.take(self.u32())).decode("utf-8", errors="replace")
+
+
+def parse_image(path: Path, raw: bytes, where: str) -> dict[str, Any]:
+    """The fields of a ROS1 sensor_msgs/Image (trailing bytes after ``data`` are ignored)."""
+    c = _Cursor(path, raw, where)
+    seq, sec, nsec = c.u32(), c.u32(), c.u32()
+    c.string()  # frame_id
+    height, width = c.u32(), c.u32()
+    encoding = c.string()
+    big_endian = bool(c.u8())
+    step = c.u32()
+    data = c.take(c.u32())
+    return {
+        "seq": seq,
+        "stamp_s": sec + nsec * 1e-9,
+        "stamp_ms": sec * 1e3 + nsec * 1e-6,
+        "height": height,
+        "width": width,
+        "encoding": encoding,
+        "big_endian": big_endian,
+        "step": step,
+        "data": data,
+    }
+
+
+class Ros1Recording(Recording):
+    """An open ROS1 .bag recording."""
+
+    def __init__(self, path: Path):
+        from rosbags.rosbag1 import Reader
+
+        self.path = path
+        self._reader: Any = None
+        self._ts = _typestore()
+        try:
+            self._reader = Reader(path)
+            self._reader.open()
+        except Exception as error:  # rosbags' ReaderError and OS errors
+            raise self.error(f"not a readable ROS1 bag ({type(error).__name__}: {error})") from error
+        try:
+            self._read_static()
+        except RecordingError:
+            self.close()
+            raise
+        except Exception as error:  # a corrupt chunk or record deep in rosbags
+            self.close()
+            raise self.error(f"corrupt ROS1 bag ({type(error).__name__}: {error})") from error
+
+    def _first(self, connections: list[Any]) -> dict[str, Any]:
+        """The first message of each topic, deserialized."""
+        out: dict[str, Any] = {}
+        if not connections:
+            return out
+        for conn, _t, raw in self._reader.messages(connections=connections):
+            if conn.topic in out:
+                continue
+            if conn.msgtype not in self._ts.types:
+                from rosbags.typesys import get_types_from_msg
+
+                self._ts.register(get_types_from_msg(conn.msgdef.data, conn.msgtype))
+            out[conn.topic] = self._ts.deserialize_ros1(raw, conn.msgtype)
+        return out
+
+    def _read_static(self) -> None:
+        conns = list(self._reader.connections)
+        if not conns or self._reader.message_count == 0:
+            raise self.error("the bag holds no messages (empty recording)")
+        topics = {c.topic: c for c in conns}
+        if "/file_version" not in topics:
+            raise self.error(
+                "not a RealSense recording: no /file_version topic (topics: "
+                + ", ".join(sorted(topics)[:8])
+                + ")"
+            )
+        wanted = [
+            c
+            for c in conns
+            if c.topic == "/file_version"
+            or c.topic.endswith(("/info", "/info/camera_info"))
+            or OPTION_TOPIC.match(c.topic)
+        ]
+        first = self._first(wanted)
+        version = int(first["/file_version"].data)
+        if version < MIN_FILE_VERSION:
+            raise self.error(
+                f"RealSense file version {version} is not supported (need >= {MIN_FILE_VERSION})"
+            )
+        self.file_version = version
+        self._start_ns = int(self._reader.start_time)
+        self.duration_ns = max(0, int(self._reader.end_time) - self._start_ns)
+
+        streams: list[StreamSpec] = []
+        self._image_conns: dict[str, tuple[StreamSpec, Any]] = {}
+        for topic, conn in sorted(topics.items()):
+            m = STREAM_TOPIC.match(topic)
+            if not m or m.group(5) != "image/data":
+                continue
+            if conn.msgtype != "sensor_msgs/msg/Image":
+                raise self.error(f"{topic}: frames of type {conn.msgtype} are not supported")
+            sensor, kind, index = int(m.group(2)), StreamKind(m.group(3)), int(m.group(4))
+            prefix = topic[: -len("image/data")]
+            info, cam = first.get(prefix + "info"), first.get(prefix + "info/camera_info")
+            if info is None or cam is None:
+                raise self.error(f"{prefix}: stream has frames but no info or camera_info (truncated?)")
+            fmt = ROS_ENCODINGS.get(str(info.encoding).lower())
+            if fmt is None:
+                raise self.error(f"{prefix}info: encoding {info.encoding!r} is not supported")
+            try:
+                model = Distortion.from_file(str(cam.distortion_model))
+            except ValueError as error:
+                raise self.error(f"{prefix}info/camera_info: {error}") from error
+            coeffs = tuple(float(x) for x in cam.D)[:5]
+            intr = StreamIntrinsics(
+                int(cam.width),
+                int(cam.height),
+                float(cam.K[0]),
+                float(cam.K[4]),
+                float(cam.K[2]),
+                float(cam.K[5]),
+                model,
+                coeffs + (0.0,) * (5 - len(coeffs)),
+            )
+            spec = StreamSpec(kind, index, sensor, int(info.fps), fmt, intr)
+            streams.append(spec)
+            self._image_conns[topic] = (spec, conn)
+        if not streams:
+            raise self.error("no depth or colour frames in the recording")
+        self.streams = tuple(streams)
+
+        self.depth_units_m = None
+        depth_sensors = {s.sensor for s in streams if s.kind is StreamKind.DEPTH}
+        for topic, msg in first.items():
+            m = OPTION_TOPIC.match(topic)
+            if m and m.group(3) == "Depth_Units" and (int(m.group(2)) in depth_sensors or not depth_sensors):
+                self.depth_units_m = f32(float(msg.data))
+
+    def frames(self) -> Iterator[RawFrame]:
+        """Decoded frames in recording order."""
+        conns = [conn for _spec, conn in self._image_conns.values()]
+        by_topic = {topic: spec for topic, (spec, _c) in self._image_conns.items()}
+        try:
+            for conn, t, raw in self._reader.messages(connections=conns):
+                spec = by_topic[conn.topic]
+                where = f"{conn.topic} at {(t - self._start_ns) * 1e-9:.3f} s"
+                img = parse_image(self.path, raw, where)
+                if (img["width"], img["height"]) != (spec.intrinsics.width, spec.intrinsics.height):
+                    raise self.error(
+                        f"{where}: image is {img['width']}x{img['height']}, the stream says "
+                        f"{spec.intrinsics.width}x{spec.intrinsics.height}"
+                    )
+                data = unpack_rows(self.path, spec, img["data"], img["step"], img["big_endian"], where)
+                yield RawFrame(spec, data, int(img["seq"]), float(img["stamp_ms"]), int(t - self._start_ns))
+        except RecordingError:
+            raise
+        except Exception as error:  # corrupt chunk, bad compression, short file deep in rosbags
+            raise self.error(
+                f"corrupt ROS1 bag while reading frames ({type(error).__name__}: {error})"
+            ) from error
+
+    def close(self) -> None:
+        """Close the bag."""
+        reader = getattr(self, "_reader", None)
+        if reader is not None:
+            with contextlib.suppress(Exception):  # a half-opened reader must not mask the real error
+                reader.close()
+            self._reader = None

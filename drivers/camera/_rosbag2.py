@@ -1,0 +1,269 @@
+"""Reader of RealSense rosbag2 .db3 recordings (librealsense 2.58 and newer).
+
+librealsense writes the SQLite file alone, with only the ``topics`` and ``messages``
+tables and no ``metadata.yaml``, so rosbags' rosbag2 Reader refuses it: the tables
+are read here and the CDR payloads deserialized with rosbags' typestore.
+
+Layout: ``/file_version`` (std_msgs/UInt32); per stream
+``/device_0/sensor_<s>/<Kind>_<i>/info`` and ``.../camera_info`` as std_msgs/String
+(``encoding=Z16;fps=30`` and ``width=..;height=..;fx=..;ppx=..;fy=..;ppy=..;model=..;
+coeffs=a,b,c,d,e``); frames on ``.../image/data`` (sensor_msgs/Image) or
+``.../image/data/compressed`` (sensor_msgs/CompressedImage, ``"rgb8; png compressed
+bgr8"``) and ``.../image/data/compressedDepth`` (``"16UC1; compressedDepth png"``: a
+12-byte header, then a 16-bit PNG); ``.../image/metadata`` as a String
+(``Frame number=..;timestamp=..;...``) right after its frame; options as Strings on
+``/device_0/sensor_<s>/option/<Name>/value`` (``Depth_Units`` [m]).
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.camera._recording import (
+    OPTION_TOPIC,
+    ROS_ENCODINGS,
+    STREAM_TOPIC,
+    Distortion,
+    RawFrame,
+    Recording,
+    StreamIntrinsics,
+    StreamKind,
+    StreamSpec,
+    check_image,
+    f32,
+    parse_key_values,
+    unpack_rows,
+)
+
+#: bytes of the compressedDepth header before the PNG (int32 format, 2 float32 quantisation params)
+COMPRESSED_DEPTH_HEADER = 12
+_ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
+_FRAME_TOPICS = ("image/data", "image/data/compressed", "image/data/compressedDepth")
+
+
+class Rosbag2Recording(Recording):
+    """An open rosbag2 .db3 recording."""
+
+    def __init__(self, path: Path):
+        from rosbags.typesys import Stores, get_typestore
+
+        self.path = path
+        self._db: sqlite3.Connection | None = None
+        self._ts = get_typestore(Stores.ROS2_HUMBLE)
+        if path.stat().st_size == 0:
+            raise self.error("the file is empty (no SQLite database)")
+        try:
+            self._db = db = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+            tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        except sqlite3.Error as error:
+            raise self.error(f"not a readable SQLite rosbag2 file ({error})") from error
+        try:
+            if not {"topics", "messages"} <= tables:
+                raise self.error(f"not a rosbag2 file: tables {sorted(tables)}, need topics and messages")
+            self._read_static()
+        except sqlite3.Error as error:
+            self.close()
+            raise self.error(f"corrupt SQLite database ({error})") from error
+        except Exception:
+            self.close()
+            raise
+
+    def _sql(self, query: str, params: tuple[Any, ...] | list[Any] = ()) -> sqlite3.Cursor:
+        if self._db is None:
+            raise self.error("the recording is closed")
+        return self._db.execute(query, params)
+
+    def _deserialize(self, data: bytes, msgtype: str, where: str) -> Any:
+        if data[:4] == _ZSTD_MAGIC:
+            raise self.error(f"{where}: zstd-compressed messages (only the RealSense SDK plays these)")
+        try:
+            return self._ts.deserialize_cdr(bytes(data), msgtype)
+        except Exception as error:  # rosbags' SerdeError and decoding errors of a corrupt payload
+            raise self.error(
+                f"{where}: corrupt {msgtype} message ({type(error).__name__}: {error})"
+            ) from error
+
+    def _first(self, topic_id: int, msgtype: str, topic: str) -> Any:
+        row = self._sql(
+            "SELECT data FROM messages WHERE topic_id=? ORDER BY timestamp, id LIMIT 1", (topic_id,)
+        ).fetchone()
+        return None if row is None else self._deserialize(row[0], msgtype, topic)
+
+    def _read_static(self) -> None:
+        rows = self._sql("SELECT id, name, type, serialization_format FROM topics").fetchall()
+        (count,) = self._sql("SELECT COUNT(*) FROM messages").fetchone()
+        if not rows or count == 0:
+            raise self.error("the database holds no messages (empty recording)")
+        self._topics = {int(i): (str(name), str(typ)) for i, name, typ, _fmt in rows}
+        by_name = {name: (i, typ) for i, (name, typ) in self._topics.items()}
+        if "/file_version" not in by_name:
+            raise self.error("not a RealSense recording: no /file_version topic")
+        for _i, name, _typ, fmt in rows:
+            if fmt != "cdr":
+                raise self.error(f"{name}: serialization {fmt!r} is not supported (need cdr)")
+        version_msg = self._first(*by_name["/file_version"], "/file_version")
+        self.file_version = int(version_msg.data) if version_msg is not None else 0
+        t0, t1 = self._sql("SELECT MIN(timestamp), MAX(timestamp) FROM messages").fetchone()
+        self._start_ns = int(t0)
+        self.duration_ns = int(t1) - int(t0)
+
+        streams: dict[str, StreamSpec] = {}
+        self._frame_topics: dict[int, StreamSpec] = {}
+        self._metadata_topics: dict[int, StreamSpec] = {}
+        for topic_id, (name, typ) in sorted(self._topics.items()):
+            m = STREAM_TOPIC.match(name)
+            if not m or m.group(5) not in _FRAME_TOPICS:
+                continue
+            prefix = name[: name.index("/image/")]
+            if prefix not in streams:
+                streams[prefix] = self._stream(
+                    prefix, int(m.group(2)), StreamKind(m.group(3)), int(m.group(4))
+                )
+            if typ not in ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"):
+                raise self.error(f"{name}: frames of type {typ} are not supported")
+            self._frame_topics[topic_id] = streams[prefix]
+        if not streams:
+            raise self.error("no depth or colour frames in the recording")
+        for topic_id, (name, _typ) in self._topics.items():
+            for prefix, spec in streams.items():
+                if name == prefix + "/image/metadata":
+                    self._metadata_topics[topic_id] = spec
+        self.streams = tuple(streams.values())
+
+        self.depth_units_m = None
+        depth_sensors = {s.sensor for s in self.streams if s.kind is StreamKind.DEPTH}
+        for topic_id, (name, typ) in self._topics.items():
+            m = OPTION_TOPIC.match(name)
+            if m and m.group(3) == "Depth_Units" and int(m.group(2)) in depth_sensors:
+                msg = self._first(topic_id, typ, name)
+                if msg is not None:
+                    try:
+                        self.depth_units_m = f32(float(msg.data))
+                    except (TypeError, ValueError) as error:
+                        raise self.error(f"{name}: depth units {msg.data!r} are not a number") from error
+
+    def _stream(self, prefix: str, sensor: int, kind: StreamKind, index: int) -> StreamSpec:
+        by_name = {name: (i, typ) for i, (name, typ) in self._topics.items()}
+        fields: dict[str, dict[str, str]] = {}
+        for leaf in ("info", "camera_info"):
+            topic = f"{prefix}/{leaf}"
+            if topic not in by_name:
+                raise self.error(f"{prefix}: stream has frames but no {leaf} topic (truncated?)")
+            msg = self._first(*by_name[topic], topic)
+            if msg is None or not isinstance(getattr(msg, "data", None), str):
+                raise self.error(f"{topic}: missing or not a string message")
+            fields[leaf] = parse_key_values(msg.data)
+        info, cam = fields["info"], fields["camera_info"]
+        fmt = info.get("encoding", "").lower()
+        fmt = fmt if fmt in ("z16", "rgb8", "bgr8", "rgba8", "bgra8", "y8") else ROS_ENCODINGS.get(fmt, "")
+        if not fmt:
+            raise self.error(f"{prefix}/info: encoding {info.get('encoding')!r} is not supported")
+        try:
+            coeffs = tuple(f32(float(c)) for c in cam.get("coeffs", "0,0,0,0,0").split(",") if c.strip())
+            intr = StreamIntrinsics(
+                int(cam["width"]),
+                int(cam["height"]),
+                f32(float(cam["fx"])),
+                f32(float(cam["fy"])),
+                f32(float(cam["ppx"])),
+                f32(float(cam["ppy"])),
+                Distortion.from_file(cam.get("model", "None")),
+                (coeffs + (0.0,) * 5)[:5],
+            )
+            fps = int(float(info.get("fps", "0")))
+        except (KeyError, ValueError) as error:
+            raise self.error(f"{prefix}/camera_info: unreadable intrinsics {cam} ({error})") from error
+        return StreamSpec(kind, index, sensor, fps, fmt, intr)
+
+    def _decode(self, spec: StreamSpec, msgtype: str, msg: Any, where: str) -> np.ndarray:
+        if msgtype == "sensor_msgs/msg/Image":
+            if (int(msg.width), int(msg.height)) != (spec.intrinsics.width, spec.intrinsics.height):
+                raise self.error(f"{where}: image is {msg.width}x{msg.height}, the stream says otherwise")
+            return unpack_rows(self.path, spec, msg.data, int(msg.step), bool(msg.is_bigendian), where)
+        import cv2
+
+        fmt = str(msg.format)
+        payload = np.asarray(msg.data, dtype=np.uint8)
+        if "compressedDepth" in fmt:
+            if not fmt.lower().startswith(("16uc1", "mono16")):
+                raise self.error(f"{where}: compressedDepth {fmt!r} is not supported (need 16UC1)")
+            payload = payload[COMPRESSED_DEPTH_HEADER:]
+        image = cv2.imdecode(payload, cv2.IMREAD_UNCHANGED) if payload.size else None
+        if image is None:
+            raise self.error(f"{where}: cannot decode the {fmt!r} image (corrupt)")
+        if image.ndim == 3:  # OpenCV decodes to BGR(A)
+            code = {
+                ("rgb8", 3): cv2.COLOR_BGR2RGB,
+                ("rgba8", 4): cv2.COLOR_BGRA2RGBA,
+                ("rgb8", 4): cv2.COLOR_BGRA2RGB,
+                ("bgr8", 4): cv2.COLOR_BGRA2BGR,
+            }.get((spec.format, image.shape[2]))
+            if code is not None:
+                image = cv2.cvtColor(image, code)
+        return check_image(self.path, spec, np.ascontiguousarray(image), where)
+
+    def frames(self) -> Iterator[RawFrame]:
+        """Decoded frames in recording order, each with its metadata's number and timestamp."""
+        ids = sorted(set(self._frame_topics) | set(self._metadata_topics))
+        marks = ",".join("?" * len(ids))
+        pending: dict[str, tuple[np.ndarray, int]] = {}
+        counters: dict[str, int] = {}
+
+        def fallback(spec: StreamSpec) -> RawFrame:
+            data, t = pending.pop(spec.name)
+            counters[spec.name] = counters.get(spec.name, 0) + 1
+            return RawFrame(spec, data, counters[spec.name], t * 1e-6, t)
+
+        try:
+            cursor = self._sql(
+                f"SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({marks}) "
+                "ORDER BY timestamp, id",
+                ids,
+            )
+            for topic_id, stamp, data in cursor:
+                name, msgtype = self._topics[topic_id]
+                t = int(stamp) - self._start_ns
+                where = f"{name} at {t * 1e-9:.3f} s"
+                if topic_id in self._frame_topics:
+                    spec = self._frame_topics[topic_id]
+                    if spec.name in pending:
+                        yield fallback(spec)
+                    msg = self._deserialize(data, msgtype, where)
+                    pending[spec.name] = (self._decode(spec, msgtype, msg, where), t)
+                    continue
+                spec = self._metadata_topics[topic_id]
+                if spec.name not in pending:
+                    continue
+                meta = parse_key_values(str(self._deserialize(data, msgtype, where).data))
+                frame_data, t_frame = pending.pop(spec.name)
+                try:
+                    number = int(meta["Frame number"])
+                    timestamp_ms = float(meta["timestamp"])
+                except (KeyError, ValueError) as error:
+                    raise self.error(f"{where}: metadata without a frame number or timestamp") from error
+                counters[spec.name] = number
+                yield RawFrame(
+                    spec,
+                    frame_data,
+                    number,
+                    timestamp_ms,
+                    t_frame,
+                    meta.get("timestamp_domain", "Hardware Clock"),
+                )
+        except sqlite3.Error as error:
+            raise self.error(f"corrupt SQLite database while reading frames ({error})") from error
+        for spec in self.streams:
+            if spec.name in pending:
+                yield fallback(spec)
+
+    def close(self) -> None:
+        """Close the database."""
+        db = getattr(self, "_db", None)
+        if db is not None:
+            db.close()
+            self._db = None
