@@ -332,18 +332,40 @@ class SafetyFilter:
         upper[self._r_slack] = 0.0
         A[self._cbf_rows, self._p_diag_idx[self._islack]] = 1.0
         if k:
-            A[cbf_rows[:k], iu] = mode_lin
+            bound = mode_rhs
+            lin = mode_lin
+            hard = np.zeros(k, dtype=bool)
+            if self.mode == "paper":
+                # A paper row is linear, ĝ_i u >= −γh_i + B_i, and its best value over the
+                # speed box is Σ_j |ĝ_ij| q̇max_j. B_i is usually far beyond that reach. A
+                # heavily weighted slack, w Σ_i (bound_i − ĝ_i u)², then makes u maximise
+                # Σ_i bound_i ĝ_i u over the box before it minimises ‖u − û‖². Such a weight
+                # would put numbers of 10¹² into OSQP, so its limit is written directly: the
+                # rows out of reach are replaced by one hard row, c u >= 0.99 Σ_j |c_j| q̇max_j
+                # with c = Σ_i bound_i ĝ_i (always feasible), in the first such row's slot.
+                reach = np.abs(mode_lin) @ lim
+                hard = bound > 0.99 * reach
+                if hard.any():
+                    c = bound[hard] @ mode_lin[hard]
+                    c = c / max(float(np.abs(c).max()), 1e-300)
+                    first = int(np.flatnonzero(hard)[0])
+                    lin = mode_lin.copy()
+                    bound = np.where(hard, -_INF, bound)
+                    lin[hard] = 0.0
+                    lin[first] = c
+                    bound[first] = 0.99 * float(np.abs(c) @ lim)
+            A[cbf_rows[:k], iu] = lin
             if uses_tau:
                 A[cbf_rows[:k], itau] = -beta
-            lower[cbf_rows[:k]] = mode_rhs
-            # A row that u = 0 does not meet gets a slack, at most down to "no worse than
-            # now" (the row at 0), so that u = 0 stays feasible.
-            # The slack is scaled, s = σ s' with σ = 1/√w: s' has unit curvature (w s² =
-            # s'²), which keeps OSQP's KKT system well conditioned for any weight w.
-            needs = mode_rhs > 0.0
+            lower[cbf_rows[:k]] = bound
+            # Any other row that u = 0 does not meet gets a slack, at most down to "no worse
+            # than now" (the row at 0), so that u = 0 stays feasible. The slack is scaled,
+            # s = σ s' with σ = 1/√w: s' has unit curvature (w s² = s'²), which keeps OSQP's
+            # KKT system well conditioned for any weight w.
+            needs = (bound > 0.0) & ~hard & np.isfinite(bound)
             if needs.any():
                 sigma = self._slack_sigma
-                upper[slack_rows[:k][needs]] = mode_rhs[needs] / sigma
+                upper[slack_rows[:k][needs]] = bound[needs] / sigma
                 cols = self._islack.start + np.flatnonzero(needs)
                 A[cbf_rows[:k][needs], cols] = sigma
         self._q[iu] = -2.0 * u_nom
