@@ -1,0 +1,741 @@
+"""The paper's task in the rendered simulation: grasp the object, carry it, place it.
+
+Every control cycle (``cfg.loop.rate_hz``, 30 Hz): render the eye-in-hand RGB-D
+camera, perceive the markers, run :meth:`ControlCore.step` with every visible
+obstacle, send the command through :class:`~sim.sim_robot.SimRobot` (``speedj``), and
+advance the physics by one period. The safety filter is active in every phase; the
+scripted motions pass through it as reference velocities.
+
+The task, phase by phase:
+
+1. ``excite``: joint motions around the start pose (``sim.kinematic.excitation_command``)
+   fill the estimators' sample memories.
+2. ``servo_grasp``: servo the object's marker to y_d1 = [461, 460] (27a).
+3. ``approach``: a scripted Cartesian approach. The marker's centre is back-projected
+   with its measured depth and the *nominal* camera (the controller's own belief; no
+   ground truth), and the flange is moved, tool axis vertical and the fingers aligned
+   with the marker's edges, first above and then around the object.
+4. ``grasp``: close the gripper; ``lift``: straight up.
+5. ``servo_place``: the target estimator is reset and the place marker becomes the
+   target, servoed to y_d2 = [359, 258].
+6. ``lower``: a scripted approach that puts the object's bottom just above the
+   place marker (back-projected like in 3); ``release``: open; ``retreat``: up.
+
+A cycle whose measurement the core refuses, or whose step fails, commands zero
+velocity (fail closed) and is recorded with its reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from drivers.robot import CommandLimits, CommandRefusedError
+from sim.clearance import Clearance, ClearanceMonitor
+from sim.kinematic import excitation_command
+from sim.render import RgbdRenderer
+from sim.run_record import RECORD_FILE, CycleRecord, RunRecorder
+from sim.scene import ROBOT_CLEARANCE_BODIES, SceneSpec, Simulation, build_model, load_scene
+from sim.sim_robot import SimRobot, rotation_vector
+from vscbf_service import camera_model as cm
+from vscbf_service.cbf import ObstacleMeasurement
+from vscbf_service.config import VscbfConfig, config_dir, load_config
+from vscbf_service.core import ControlCore, ControlStep, PointMeasurement
+from vscbf_service.errors import VscbfError
+from vscbf_service.frame import Frame
+from vscbf_service.kinematics import UR3Kinematics
+from vscbf_service.perception import Outcome, Perception, PerceptionResult, PointResult
+
+#: the paper's desired pixels: grasp (on the object's marker) and place (on the place marker) [px]
+Y_D1_PX = (461.0, 460.0)
+Y_D2_PX = (359.0, 258.0)
+#: the gain presets: the project's tuned defaults and the paper's experiment gains
+PRESETS = {"tuned": "core.toml", "paper": "paper-gains.toml"}
+
+
+def preset_config(name: str) -> VscbfConfig:
+    """The configuration of a gain preset (``tuned`` or ``paper``)."""
+    if name not in PRESETS:
+        raise VscbfError(f"unknown gain preset {name!r} (known: {', '.join(sorted(PRESETS))})")
+    return load_config(config_dir() / PRESETS[name])
+
+
+def with_mode(cfg: VscbfConfig, mode: str) -> VscbfConfig:
+    """``cfg`` with the safety filter's mode replaced (exact, paper, off)."""
+    if mode not in ("exact", "paper", "off"):
+        raise VscbfError(f"unknown filter mode {mode!r} (known: exact, paper, off)")
+    return dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, mode=mode))  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class ExperimentSettings:
+    """The task's parameters (pixels [px], lengths [m], times [s], speeds [m/s], [rad/s])."""
+
+    y_d1_px: tuple[float, float] = Y_D1_PX
+    y_d2_px: tuple[float, float] = Y_D2_PX
+    #: a servo phase has converged when ‖Δy‖ < goal_px for hold_s
+    goal_px: float = 0.7
+    hold_s: float = 0.5
+    servo_timeout_s: float = 40.0
+    #: the longest a target may stay out of sight in a servo phase before the run aborts
+    lost_timeout_s: float = 3.0
+    #: speedj's acceleration of the leading axis [rad/s²] and its expiry time [s]
+    accel_rad_s2: float = 8.0
+    command_time_s: float = 0.1
+    #: where the object's top face sits in the tool frame when grasped (pads span z 0.04..0.10)
+    grasp_depth_in_tool_m: float = 0.07
+    pregrasp_height_m: float = 0.06
+    lift_m: float = 0.20
+    #: gap between the object's bottom and the place pad when released
+    release_gap_m: float = 0.008
+    retreat_m: float = 0.06
+    #: scripted motions: speed caps and the proportional gain [1/s]
+    max_speed_m_s: float = 0.06
+    max_rate_rad_s: float = 0.5
+    move_gain_per_s: float = 2.0
+    move_tolerance_m: float = 0.002
+    move_timeout_s: float = 8.0
+    gripper_s: float = 0.8
+    #: a placed object lies within this of the place marker's centre (horizontally)
+    place_tolerance_m: float = 0.025
+
+
+# --------------------------------------------------------------------------- truth
+
+
+def true_camera(spec: SceneSpec) -> cm.CameraTruth:
+    """The scene's real camera as a :class:`CameraTruth` (principal point at the image centre)."""
+    c = spec.camera
+    return cm.CameraTruth(
+        c.fy_px, c.fy_px, (c.width_px - 1) / 2.0, (c.height_px - 1) / 2.0,
+        np.array(c.mount_xyz_m), np.array(c.mount_rpy_rad),
+    )
+
+
+def marker_point(sim: Simulation, which: str) -> np.ndarray:
+    """Centre of the object's (``"object"``) or the place's (``"place"``) marker [m], base frame."""
+    spec = sim.scene
+    if which == "object":
+        R, p = sim.body_pose("object")
+        return p + R @ np.array([0.0, 0.0, spec.object.size_m[2] / 2 + 0.001])
+    R, p = sim.body_pose("place")
+    return p + R @ np.array([0.0, 0.0, 0.003])
+
+
+# --------------------------------------------------------------------------- perception → core
+
+
+def obstacle_measurements(
+    result: PerceptionResult, names: Mapping[int, str], size_px: tuple[int, int]
+) -> dict[str, ObstacleMeasurement]:
+    """The core's obstacle inputs from perception.
+
+    A disc whose centre lies outside the image (a partly visible obstacle) is replaced
+    by the disc centred at the nearest image pixel whose radius grows by the shift: it
+    contains the original, so h can only decrease (conservative).
+    """
+    w, h = size_px
+    out = {}
+    for obs in result.visible_obstacles():
+        c = np.asarray(obs.y_px, dtype=float)
+        clipped = np.clip(c, [0.0, 0.0], [w - 1.0, h - 1.0])
+        radius = float(obs.r_px + np.linalg.norm(c - clipped))
+        out[names[obs.marker_id]] = ObstacleMeasurement(clipped, radius, float(obs.z_min_m))
+    return out
+
+
+def point_measurement(point: PointResult) -> PointMeasurement | None:
+    """The core's target input from perception (None unless measured with depth)."""
+    obs = point.observation
+    if obs is None or point.outcome not in (Outcome.OK, Outcome.PARTLY_VISIBLE):
+        return None
+    return PointMeasurement(np.asarray(obs.y_px, dtype=float), float(obs.depth_m))
+
+
+# --------------------------------------------------------------------------- scripted motion
+
+
+def down_rotation(yaw_rad: float) -> np.ndarray:
+    """Flange orientation with the tool z axis pointing straight down, turned by ``yaw_rad``."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
+
+
+def cartesian_velocity(
+    kin: UR3Kinematics, q: np.ndarray, p_goal: np.ndarray, R_goal: np.ndarray, s: ExperimentSettings
+) -> tuple[np.ndarray, float]:
+    """Joint velocities [rad/s] that move the flange towards (p_goal, R_goal); the position error [m].
+
+    Resolved rate: a capped proportional twist in the base frame, mapped through the
+    pseudo-inverse of the flange Jacobian (LOCAL frame, so rotated into it first).
+    """
+    st = kin.state(q)
+    dp = p_goal - st.xi
+    err = float(np.linalg.norm(dp))
+    v = s.move_gain_per_s * dp
+    speed = float(np.linalg.norm(v))
+    if speed > s.max_speed_m_s:
+        v *= s.max_speed_m_s / speed
+    w = s.move_gain_per_s * rotation_vector(R_goal @ st.R.T)
+    rate = float(np.linalg.norm(w))
+    if rate > s.max_rate_rad_s:
+        w *= s.max_rate_rad_s / rate
+    twist_local = np.concatenate([st.R.T @ v, st.R.T @ w])
+    return np.linalg.pinv(st.J_local, rcond=1e-3) @ twist_local, err
+
+
+def back_project(cfg: VscbfConfig, kin: UR3Kinematics, q: np.ndarray, meas: PointMeasurement) -> np.ndarray:
+    """The point [m] (base frame) at pixel y and depth ᶜz, as the nominal camera believes."""
+    cam = cm.CameraTruth.from_config(cfg.camera.nominal)
+    ray = np.linalg.solve(cam.K, np.array([meas.y_px[0], meas.y_px[1], 1.0])) * meas.depth_m
+    R_c, t_c = cam.extrinsic
+    R, xi = kin.flange_pose(q)
+    return np.asarray(R @ (R_c.T @ (ray - t_c)) + xi)
+
+
+def marker_yaw_in_tool(point: PointResult) -> float:
+    """Rotation about the tool axis [rad] that aligns the fingers with the marker's edges.
+
+    The image axes are taken as the tool's x and y (nominal mounting); the result is
+    reduced to [−π/4, π/4] (a square object grips the same every quarter turn).
+    """
+    det = point.detection
+    if det is None:
+        return 0.0
+    d = det.corners[1] - det.corners[0]
+    angle = math.atan2(float(d[1]), float(d[0]))
+    return (angle + math.pi / 4) % (math.pi / 2) - math.pi / 4
+
+
+def flange_yaw(R: np.ndarray) -> float:
+    """Yaw [rad] of the flange's x axis projected on the table."""
+    return math.atan2(float(R[1, 0]), float(R[0, 0]))
+
+
+# --------------------------------------------------------------------------- contacts
+
+
+class ContactCounter:
+    """Counts contact episodes between the robot's end (gripper, camera, flange) and obstacles.
+
+    Called after every physics step; an episode starts when some robot–obstacle geom
+    pair touches after a step in which none did.
+    """
+
+    def __init__(self, model: mujoco.MjModel, spec: SceneSpec):
+        def geoms(body: str) -> set[int]:
+            b = model.body(body).id
+            return {g for g in range(model.ngeom) if model.geom_bodyid[g] == b}
+
+        self._robot = set().union(*(geoms(b) for b in ROBOT_CLEARANCE_BODIES))
+        self._obstacles = set().union(*(geoms(o.name) for o in spec.obstacles))
+        self.episodes = 0
+        self.touching = False
+        self.steps_in_contact = 0
+
+    def __call__(self, data: mujoco.MjData) -> None:
+        """Update from the contacts of the last physics step."""
+        touching = False
+        if data.ncon:
+            pairs = data.contact.geom[: data.ncon]
+            for g1, g2 in pairs:
+                a, b = int(g1), int(g2)
+                if (a in self._robot and b in self._obstacles) or (b in self._robot and a in self._obstacles):
+                    touching = True
+                    break
+        if touching:
+            self.steps_in_contact += 1
+            if not self.touching:
+                self.episodes += 1
+        self.touching = touching
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+@dataclass
+class CycleOutcome:
+    """What one cycle produced (for the task's logic)."""
+
+    perception: PerceptionResult
+    target: PointMeasurement | None
+    step: ControlStep | None
+    clearance: Clearance
+    dy_px: np.ndarray | None
+
+
+#: computes a command from (loop, perception result, target) in place of the core (baselines)
+Controller = Callable[["ClosedLoop", PerceptionResult, PointMeasurement | None], np.ndarray]
+
+
+@dataclass
+class LoopStats:
+    """Per-run counters and per-frame costs [s]."""
+
+    cycles: int = 0
+    failed_cycles: int = 0
+    min_h: float = math.inf
+    min_clearance_m: float = math.inf
+    unprotected_cycles: int = 0
+    render_s: list[float] = field(default_factory=list)
+    perception_s: list[float] = field(default_factory=list)
+    control_s: list[float] = field(default_factory=list)
+    physics_s: list[float] = field(default_factory=list)
+    reasons: dict[str, int] = field(default_factory=dict)
+
+
+FrameFilter = Callable[[Frame], Frame]
+MeasurementNoise = Callable[
+    [PointMeasurement | None, dict[str, ObstacleMeasurement]],
+    tuple[PointMeasurement | None, dict[str, ObstacleMeasurement]],
+]
+
+
+class ClosedLoop:
+    """One rendered closed loop: scene, robot, camera, perception, control core, records.
+
+    ``frame_filter`` may alter each rendered frame before perception (depth noise and
+    holes); ``noise`` may alter the measurements before the core (pixel noise).
+    """
+
+    def __init__(
+        self,
+        cfg: VscbfConfig,
+        spec: SceneSpec,
+        *,
+        model: mujoco.MjModel | None = None,
+        record_path: Path | None = None,
+        settings: ExperimentSettings | None = None,
+        frame_filter: FrameFilter | None = None,
+        noise: MeasurementNoise | None = None,
+    ):
+        self.cfg = cfg
+        self.spec = spec
+        self.settings = settings or ExperimentSettings()
+        self.model = model if model is not None else build_model(spec)
+        self.sim = Simulation(spec, self.model)
+        self.robot = SimRobot(self.sim, CommandLimits(speed_limits_rad_s=cfg.robot.speed_limits_rad_s))
+        self.robot.connect()
+        self.kin = UR3Kinematics(cfg.robot.flange_frame)
+        self.core = ControlCore(cfg, self.kin)
+        self.renderer = RgbdRenderer.for_scene(self.model, spec)
+        self.perception = Perception(spec.object.marker.marker_id, spec.place.marker.marker_id, spec.obstacle_ids)
+        self.obstacle_names = {o.marker.marker_id: o.name for o in spec.obstacles}
+        self.clearance = ClearanceMonitor(self.model, spec)
+        self.contacts = ContactCounter(self.model, spec)
+        self.camera = true_camera(spec)
+        self.size_px = (spec.camera.width_px, spec.camera.height_px)
+        self.dt = 1.0 / cfg.loop.rate_hz
+        self.recorder = RunRecorder(record_path) if record_path is not None else None
+        self.frame_filter = frame_filter
+        self.noise = noise
+        self.stats = LoopStats()
+        self.last_frame: Frame | None = None
+        self.tracked = "object"
+        #: the tracked point on the object's marker: a corner of its black square (see feature())
+        self.corner_index: int | None = None
+        self._corner_local_m: np.ndarray | None = None
+
+    def track(self, which: str) -> None:
+        """Track the object's (``"object"``) or the place's (``"place"``) marker from now on."""
+        self.tracked = which
+        self.core.reset_target()
+
+    def feature(self, point: PointResult) -> PointMeasurement | None:
+        """The tracked feature point of a marker.
+
+        The place marker's feature is its centre. The object's is the corner of its black
+        square that is lowest-right in the image at first sighting (then always the same
+        physical corner): y_d1 = [461, 460] lies 20 px from the image's bottom edge, where a
+        marker centred on it would be cut by the border and lost. Its depth is the median
+        of the valid depths in a 5x5 window at the corner (the corner lies on the plate).
+        """
+        meas = point_measurement(point)
+        if self.tracked != "object" or meas is None or point.detection is None or self.last_frame is None:
+            return meas
+        corners = point.detection.corners
+        if self.corner_index is None:
+            self.corner_index = int(np.argmax(corners.sum(axis=1)))
+            self._corner_local_m = self._corner_in_object(corners[self.corner_index])
+        y = corners[self.corner_index]
+        u, v = round(float(y[0])), round(float(y[1]))
+        depth = np.asarray(self.last_frame.depth_m)[max(v - 2, 0) : v + 3, max(u - 2, 0) : u + 3]
+        valid = depth[np.isfinite(depth)]
+        if valid.size < 3:
+            return None
+        return PointMeasurement(np.asarray(y, dtype=float), float(np.median(valid)))
+
+    def _corner_in_object(self, y_px: np.ndarray) -> np.ndarray:
+        """Which corner of the black square (object frame [m]) projects nearest ``y_px`` (truth)."""
+        half = self.spec.object.marker.size_m / 2
+        top = self.spec.object.size_m[2] / 2 + 0.001
+        R, p = self.sim.body_pose("object")
+        flange = self.kin.state(self.sim.q)
+        best, best_d = np.zeros(3), math.inf
+        for sx in (-1.0, 1.0):
+            for sy in (-1.0, 1.0):
+                local = np.array([sx * half, sy * half, top])
+                y, _ = cm.project(self.camera, flange, p + R @ local)
+                d = float(np.linalg.norm(y - y_px))
+                if d < best_d:
+                    best, best_d = local, d
+        return best
+
+    def tracked_point_m(self) -> np.ndarray:
+        """The true position [m] of the tracked feature point (base frame)."""
+        if self.tracked == "object" and self._corner_local_m is not None:
+            R, p = self.sim.body_pose("object")
+            return np.asarray(p + R @ self._corner_local_m)
+        return marker_point(self.sim, self.tracked)
+
+    def close(self) -> None:
+        """Stop the arm and free the renderer and the record file."""
+        self.robot.close()
+        self.renderer.close()
+        if self.recorder is not None:
+            self.recorder.close()
+
+    @property
+    def q(self) -> np.ndarray:
+        """Measured joint angles [rad] (from the robot's state)."""
+        return np.array(self.robot.state().q_rad)
+
+    def theta_error(self) -> float:
+        """‖θ̂ − θ‖/‖θ‖ of the target estimator against the true camera and marker point."""
+        est = self.core.target
+        if est is None:
+            return math.nan
+        theta = cm.theta_from_physical(self.camera, self.tracked_point_m())
+        return float(np.linalg.norm(est.theta - theta) / np.linalg.norm(theta))
+
+    def perceive(self) -> PerceptionResult:
+        """Render and perceive the current state."""
+        t0 = time.perf_counter()
+        frame = self.renderer.render(self.sim.data)
+        if self.frame_filter is not None:
+            frame = self.frame_filter(frame)
+        self.last_frame = frame
+        t1 = time.perf_counter()
+        result = self.perception(frame)
+        self.stats.render_s.append(t1 - t0)
+        self.stats.perception_s.append(time.perf_counter() - t1)
+        return result
+
+    def cycle(
+        self,
+        phase: str,
+        *,
+        y_d_px: np.ndarray | None = None,
+        u_reference: np.ndarray | None = None,
+        controller: Controller | None = None,
+    ) -> CycleOutcome:
+        """One control cycle: perceive, control (core or ``controller``), command, advance 1/rate."""
+        result = self.perceive()
+        point = result.target if self.tracked == "object" else result.place
+        target = self.feature(point)
+        obstacles = obstacle_measurements(result, self.obstacle_names, self.size_px)
+        if self.noise is not None:
+            target, obstacles = self.noise(target, obstacles)
+        q = self.q
+        t0 = time.perf_counter()
+        step: ControlStep | None = None
+        reason = ""
+        dy = None if (target is None or y_d_px is None) else np.asarray(target.y_px) - y_d_px
+        servo = y_d_px is not None and target is not None
+        try:
+            if controller is not None:
+                u = controller(self, result, target)
+                u_nom = u
+                step = self.core.step(q, self.dt, target, obstacles, phase=phase)  # h only (filter off)
+                step = step._replace(u=u, u_nom=u_nom)
+            else:
+                step = self.core.step(
+                    q, self.dt, target, obstacles,
+                    y_d_px=y_d_px if servo else None,
+                    u_reference=u_reference if (servo or y_d_px is None) else None,
+                    phase=phase,
+                )
+                u = step.u if step.ok else np.zeros(6)
+                if not step.ok:
+                    reason = step.reason or "filter failed"
+        except VscbfError as error:  # refused measurement: fail closed
+            u = np.zeros(6)
+            reason = f"{type(error).__name__}: {error}"
+        self.stats.control_s.append(time.perf_counter() - t0)
+        try:
+            self.robot.speedj(u, self.settings.accel_rad_s2, self.settings.command_time_s)
+        except CommandRefusedError as error:
+            self.robot.stopj(self.settings.accel_rad_s2)
+            u = np.zeros(6)
+            reason = reason or str(error)
+        if not np.any(u) and step is not None:
+            self.core.command_applied(np.zeros(6))
+        clearance = self.clearance(self.sim.data)
+        self._account(phase, q, target, y_d_px, dy, step, u, clearance, reason, point.outcome.value)
+        t1 = time.perf_counter()
+        self.robot.advance(self.dt, self.contacts)
+        self.stats.physics_s.append(time.perf_counter() - t1)
+        return CycleOutcome(result, target, step, clearance, dy)
+
+    def _account(
+        self, phase: str, q: np.ndarray, target: PointMeasurement | None, y_d_px: np.ndarray | None,
+        dy: np.ndarray | None, step: ControlStep | None, u: np.ndarray, clearance: Clearance,
+        reason: str, outcome: str,
+    ) -> None:
+        st = self.stats
+        st.cycles += 1
+        h = step.h if step is not None else {}
+        if reason:
+            st.failed_cycles += 1
+            key = reason.split(":")[0]
+            st.reasons[key] = st.reasons.get(key, 0) + 1
+        if h:
+            st.min_h = min(st.min_h, min(h.values()))
+        st.min_clearance_m = min(st.min_clearance_m, clearance.min_m)
+        if clearance.min_m <= 0.0 and all(v >= 0.0 for v in h.values()):
+            st.unprotected_cycles += 1
+        if self.recorder is None:
+            return
+        names = [o.name for o in self.spec.obstacles]
+        self.recorder.write(CycleRecord(
+            t_s=self.sim.time_s,
+            phase=phase,
+            q_rad=q.tolist(),
+            y_px=None if target is None else [float(v) for v in target.y_px],
+            y_d_px=None if y_d_px is None else [float(v) for v in y_d_px],
+            dy_px=None if dy is None else [float(v) for v in dy],
+            h_m=h,
+            u_nom_rad_s=(step.u_nom if step is not None else np.zeros(6)).tolist(),
+            u_rad_s=np.asarray(u).tolist(),
+            theta_rel_err=self.theta_error(),
+            clearance_m=clearance.min_m,
+            clearance_per_obstacle_m=dict(zip(names, clearance.per_obstacle_m, strict=True)),
+            ok=not reason,
+            reason=reason,
+            solver_status=step.solver_status if step is not None else "",
+            slack=step.slack if step is not None else 0.0,
+            target_outcome=outcome,
+        ))
+
+    # -- phases ------------------------------------------------------------------------
+
+    def excite(self) -> None:
+        """The excitation phase (fills the estimators' memories)."""
+        q0 = self.q
+        n = round(self.cfg.loop.excitation_s / self.dt)
+        for k in range(n):
+            u_ref = excitation_command(
+                k * self.dt, self.q, q0, self.cfg.loop.excitation_amplitude_rad, self.cfg.loop.excitation_s
+            )
+            self.cycle("excite", u_reference=u_ref)
+
+    def servo(self, phase: str, y_d_px: np.ndarray, controller: Controller | None = None) -> ServoResult:
+        """Servo the tracked point to ``y_d_px`` until converged, lost or timed out."""
+        s = self.settings
+        held = lost = 0
+        start = self.sim.time_s
+        last_dy = math.inf
+        hold_n = max(1, round(s.hold_s / self.dt))
+        while self.sim.time_s - start < s.servo_timeout_s:
+            out = self.cycle(phase, y_d_px=y_d_px, controller=controller)
+            if out.dy_px is None:
+                lost += 1
+                held = 0
+                if lost * self.dt > s.lost_timeout_s:
+                    return ServoResult(False, math.inf, math.nan, "target lost")
+                continue
+            lost = 0
+            last_dy = float(np.linalg.norm(out.dy_px))
+            held = held + 1 if last_dy < s.goal_px else 0
+            if held >= hold_n:
+                return ServoResult(True, last_dy, self.sim.time_s - start - s.hold_s, "")
+        return ServoResult(False, last_dy, math.nan, "timeout")
+
+    def move_to(self, phase: str, p_goal: np.ndarray, R_goal: np.ndarray) -> bool:
+        """A scripted flange motion through the safety filter; True when it arrived."""
+        s = self.settings
+        start = self.sim.time_s
+        while self.sim.time_s - start < s.move_timeout_s:
+            u_ref, err = cartesian_velocity(self.kin, self.q, p_goal, R_goal, s)
+            if err < s.move_tolerance_m:
+                return True
+            self.cycle(phase, u_reference=u_ref)
+        return False
+
+    def wait(self, phase: str, duration_s: float) -> None:
+        """Hold still (zero reference through the filter) for ``duration_s`` [s]."""
+        for _ in range(max(1, round(duration_s / self.dt))):
+            self.cycle(phase, u_reference=np.zeros(6))
+
+
+@dataclass(frozen=True)
+class ServoResult:
+    """A servo phase's result: converged, final ‖Δy‖ [px], time to goal [s], why not."""
+
+    converged: bool
+    final_error_px: float
+    time_to_goal_s: float
+    reason: str
+
+
+# --------------------------------------------------------------------------- the task
+
+
+@dataclass
+class TaskResult:
+    """The outcome of the whole grasp-and-place task."""
+
+    summary: dict[str, object]
+    record_path: Path | None
+
+
+def run_paper_task(
+    cfg: VscbfConfig,
+    spec: SceneSpec | None = None,
+    *,
+    out_dir: Path | None = None,
+    settings: ExperimentSettings | None = None,
+) -> TaskResult:
+    """Run the grasp-and-place task; write ``record.jsonl`` into ``out_dir`` if given."""
+    spec = spec if spec is not None else load_scene("paper")
+    s = settings or ExperimentSettings()
+    record = out_dir / RECORD_FILE if out_dir is not None else None
+    loop = ClosedLoop(cfg, spec, record_path=record, settings=s)
+    wall0 = time.perf_counter()
+    failure = ""
+    grasp = place = ServoResult(False, math.nan, math.nan, "not run")
+    placed = False
+    try:
+        loop.excite()
+        grasp = loop.servo("servo_grasp", np.array(s.y_d1_px))
+        if not grasp.converged:
+            failure = f"servo to y_d1: {grasp.reason}"
+        else:
+            failure = _grasp(loop)
+        if not failure:
+            loop.track("place")
+            place = loop.servo("servo_place", np.array(s.y_d2_px))
+            if not place.converged:
+                failure = f"servo to y_d2: {place.reason}"
+            else:
+                failure = _place(loop)
+                placed = not failure and _is_placed(loop)
+    finally:
+        wall = time.perf_counter() - wall0
+        loop.robot.stopj(s.accel_rad_s2)
+        loop.close()
+    st = loop.stats
+    errors = [e for e in (grasp.final_error_px, place.final_error_px) if not math.isnan(e)]
+    summary: dict[str, object] = {
+        "mode": cfg.filter.mode,
+        "min_h": st.min_h,
+        "min_clearance_m": st.min_clearance_m,
+        "final_pixel_error_px": max(errors) if len(errors) == 2 else math.inf,
+        "final_pixel_error_grasp_px": grasp.final_error_px,
+        "final_pixel_error_place_px": place.final_error_px,
+        "converged": grasp.converged and place.converged,
+        "placed": placed,
+        "collisions": loop.contacts.episodes,
+        "collision_steps": loop.contacts.steps_in_contact,
+        "unprotected_contact_cycles": st.unprotected_cycles,
+        "time_to_goal_grasp_s": grasp.time_to_goal_s,
+        "time_to_goal_place_s": place.time_to_goal_s,
+        "sim_time_s": loop.sim.time_s,
+        "wall_time_s": wall,
+        "realtime_factor": loop.sim.time_s / wall if wall > 0 else math.nan,
+        "cycles": st.cycles,
+        "failed_cycles": st.failed_cycles,
+        "failure_reasons": st.reasons,
+        "failure": failure,
+        "per_frame_median_ms": _frame_costs(st),
+        "finding": _finding(st, loop.contacts),
+    }
+    return TaskResult(summary, record)
+
+
+def _frame_costs(st: LoopStats) -> dict[str, float]:
+    def med(x: list[float]) -> float:
+        return float(np.median(x) * 1e3) if x else math.nan
+
+    return {
+        "render": med(st.render_s), "perception": med(st.perception_s),
+        "control": med(st.control_s), "physics": med(st.physics_s),
+    }
+
+
+def _finding(st: LoopStats, contacts: ContactCounter) -> str:
+    if st.unprotected_cycles or (contacts.episodes and st.min_h >= 0.0):
+        return (
+            "h >= 0 held in every cycle with a contact, yet the true clearance reached zero: "
+            "geometry that the paper's h (a disc about y_xi and the depth margin d_s) does not protect"
+        )
+    return ""
+
+
+def _grasp(loop: ClosedLoop) -> str:
+    """Approach the object along the measurements, close the gripper, lift. '' or why not."""
+    s = loop.settings
+    out = loop.cycle("approach", u_reference=np.zeros(6))
+    point = out.perception.target
+    meas = point_measurement(point)  # the marker's centre, the middle of the object's top
+    if meas is None:
+        return "approach: object marker not measured"
+    top = back_project(loop.cfg, loop.kin, loop.q, meas)
+    R_now, _ = loop.kin.flange_pose(loop.q)
+    R_goal = down_rotation(flange_yaw(R_now)) @ _rz(marker_yaw_in_tool(point))
+    grip = top - R_goal @ np.array([0.0, 0.0, s.grasp_depth_in_tool_m])
+    above = grip + np.array([0.0, 0.0, s.pregrasp_height_m])
+    if not loop.move_to("approach", above, R_goal) or not loop.move_to("approach", grip, R_goal):
+        return "approach: did not arrive"
+    loop.robot.set_gripper(True)
+    loop.wait("grasp", s.gripper_s)
+    _, p = loop.kin.flange_pose(loop.q)
+    if not loop.move_to("lift", p + np.array([0.0, 0.0, s.lift_m]), R_goal):
+        return "lift: did not arrive"
+    return ""
+
+
+def _place(loop: ClosedLoop) -> str:
+    """Lower the object onto the place marker, release, retreat. '' or why not."""
+    s = loop.settings
+    out = loop.cycle("lower", u_reference=np.zeros(6))
+    if out.target is None:
+        return "lower: place marker not measured"
+    pad = back_project(loop.cfg, loop.kin, loop.q, out.target)
+    R_now, _ = loop.kin.flange_pose(loop.q)
+    R_goal = down_rotation(flange_yaw(R_now))
+    depth = s.grasp_depth_in_tool_m + loop.spec.object.size_m[2] + s.release_gap_m
+    goal = pad + np.array([0.0, 0.0, depth])
+    if not loop.move_to("lower", goal + np.array([0.0, 0.0, 0.03]), R_goal) or not loop.move_to(
+        "lower", goal, R_goal
+    ):
+        return "lower: did not arrive"
+    loop.robot.set_gripper(False)
+    loop.wait("release", s.gripper_s)
+    _, p = loop.kin.flange_pose(loop.q)
+    if not loop.move_to("retreat", p + np.array([0.0, 0.0, s.retreat_m]), R_goal):
+        return "retreat: did not arrive"
+    loop.wait("done", 0.3)
+    return ""
+
+
+def _is_placed(loop: ClosedLoop) -> bool:
+    """The object rests upright on the table within the tolerance of the place marker."""
+    R, p = loop.sim.body_pose("object")
+    _, pad = loop.sim.body_pose("place")
+    upright = R[2, 2] > math.cos(math.radians(10))
+    resting = abs(p[2] - (loop.spec.table.top_z_m + loop.spec.object.size_m[2] / 2)) < 0.01
+    near = float(np.linalg.norm(p[:2] - pad[:2])) < loop.settings.place_tolerance_m
+    return bool(upright and resting and near)
+
+
+def _rz(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
