@@ -148,6 +148,10 @@ class Recording(abc.ABC):
     def frames(self) -> Iterator[RawFrame]:
         """Decoded video frames of every stream, from the start, in recording order."""
 
+    def joint_states(self, topic: str) -> list[tuple[int, tuple[float, ...]]]:
+        """``(time_ns since the start, joint positions [rad])`` recorded on ``topic`` (none by default)."""
+        return []
+
     @abc.abstractmethod
     def close(self) -> None:
         """Release the file."""

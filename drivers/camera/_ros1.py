@@ -227,6 +227,20 @@ class Ros1Recording(Recording):
                 f"corrupt ROS1 bag while reading frames ({type(error).__name__}: {error})"
             ) from error
 
+    def joint_states(self, topic: str) -> list[tuple[int, tuple[float, ...]]]:
+        """Joint positions [rad] recorded on ``topic`` (sensor_msgs/JointState), with their times [ns]."""
+        conns = [c for c in self._reader.connections if c.topic == topic]
+        out: list[tuple[int, tuple[float, ...]]] = []
+        if not conns:
+            return out
+        try:
+            for conn, t, raw in self._reader.messages(connections=conns):
+                msg = self._ts.deserialize_ros1(raw, conn.msgtype)
+                out.append((int(t - self._start_ns), tuple(float(x) for x in msg.position)))
+        except Exception as error:  # corrupt messages deep in rosbags
+            raise self.error(f"{topic}: corrupt joint states ({type(error).__name__}: {error})") from error
+        return out
+
     def close(self) -> None:
         """Close the bag."""
         reader = getattr(self, "_reader", None)
