@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import socket
@@ -438,6 +439,42 @@ def test_position_limit_triggers_a_protective_stop(lockstep):
     assert snap.values["safety_status_bits"] & (1 << 2)
     assert snap.values["runtime_state"] == RuntimeState.PAUSED
     assert lockstep.backend.state().q_rad[5] <= 2 * math.pi + 1e-9
+
+
+def test_script_ports_stream_no_state_and_a_reading_client_blocks_nothing(robot):
+    # a client that only reads (as a state monitor would) gets nothing: the mock
+    # streams no robot-state messages on 30002/30003 ...
+    readers = [socket.create_connection((HOST, port), timeout=2.0)
+               for port in (robot.secondary_port, robot.realtime_port)]
+    try:
+        for sock in readers:
+            sock.settimeout(0.2)
+            with pytest.raises(TimeoutError):
+                sock.recv(4096)
+        # ... and neither the server nor other clients wait for it
+        send_script(HOST, render_control_script(ControlScriptParams()), robot.secondary_port)
+        assert _wait(lambda: robot.controller.program is not None)
+    finally:
+        for sock in readers:
+            sock.close()
+
+
+def test_script_port_cuts_off_an_endless_line(robot, monkeypatch):
+    from sim.mock_robot import secondary_server
+
+    monkeypatch.setattr(secondary_server, "MAX_LINE_CHARS", 10_000)
+    with socket.create_connection((HOST, robot.secondary_port), timeout=2.0) as sock:
+        with contextlib.suppress(OSError):  # the server may close while we still send
+            for _ in range(10):
+                sock.sendall(b"x" * 4096)
+        assert _wait(lambda: any("client dropped" in u for u in robot.controller.unsupported))
+        sock.settimeout(2.0)
+        with contextlib.suppress(OSError):
+            assert sock.recv(4096) == b""  # closed by the server
+    assert robot.controller.program is None
+    # the port still serves
+    send_script(HOST, render_control_script(ControlScriptParams()), robot.secondary_port)
+    assert _wait(lambda: robot.controller.program is not None)
 
 
 def test_other_programs_are_logged_unsupported_never_run(robot):

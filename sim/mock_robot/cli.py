@@ -25,6 +25,7 @@ import signal
 import threading
 from collections.abc import Callable
 from types import FrameType
+from typing import Any
 
 from sim.mock_robot.backend import RobotBackend
 from sim.mock_robot.kinematic import KinematicBackend
@@ -131,14 +132,6 @@ def run(args: argparse.Namespace) -> int:
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
-    stop = threading.Event()
-
-    def _on_signal(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGINT, _on_signal)
-        signal.signal(signal.SIGTERM, _on_signal)
     try:
         robot = MockRobot(config_from_args(args), backend_factory(args))
     except VscbfError as error:
@@ -150,6 +143,15 @@ def run(args: argparse.Namespace) -> int:
         robot.stop()  # the servers that did bind
         _log.error("cannot start the mock robot: %s", error)
         return 1
+    stop = threading.Event()
+
+    def _on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    previous: dict[signal.Signals, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, _on_signal)
     _log.info(
         "mock UR3 (%s, %s backend, %g Hz%s) on %s: RTDE %d, secondary %d, real-time %d, dashboard %d",
         "CB3" if args.cb3 else "e-Series",
@@ -170,6 +172,8 @@ def run(args: argparse.Namespace) -> int:
                 stop.wait(0.5)
     finally:
         robot.stop()
+        for sig, handler in previous.items():  # an embedding process keeps its own
+            signal.signal(sig, handler)
     return 0
 
 
