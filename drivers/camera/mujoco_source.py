@@ -1,0 +1,124 @@
+"""The MuJoCo eye-in-hand camera as a :class:`CameraSource`.
+
+Renders colour and depth of the scene (:mod:`sim.scene`, :class:`sim.render.RgbdRenderer`)
+with the arm at the joint angles it is given, from one of:
+
+- a robot driver (:class:`drivers.robot.RobotInterface`): each frame shows the arm at
+  the driver's latest state (the sim-in-the-loop camera, live, endless);
+- a callable returning joint positions [rad] (e.g. a running :class:`sim.scene.Simulation`);
+- a recorded joint trajectory: times [s] and joint positions [rad], one frame per
+  sample, then :class:`EndOfStream` (MuJoCo replay).
+
+Only kinematics is evaluated (no physics step): the picture is exactly the given pose.
+``MUJOCO_GL=egl`` renders headless on the CPU.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from drivers.camera.source import CameraSource, EndOfStream
+from vscbf_service.errors import CameraError
+from vscbf_service.frame import Frame
+
+JointProvider = Callable[[], Sequence[float]]
+
+
+class MujocoSource(CameraSource):
+    """Frames rendered by MuJoCo from ``scene`` (a SceneSpec or a bundled scene name).
+
+    Give exactly one of ``robot`` (has ``state()`` with ``q_rad`` and ``timestamp_s``),
+    ``joints`` (a callable returning 6 joint positions [rad]) or ``trajectory``
+    (``(times_s, q_rad)`` with shapes (N,) and (N, 6)). ``width``/``height`` [px] default to
+    the scene camera's.
+    """
+
+    name = "sim"
+
+    def __init__(
+        self,
+        scene: Any = "paper",
+        *,
+        robot: Any = None,
+        joints: JointProvider | None = None,
+        trajectory: tuple[Sequence[float], Sequence[Sequence[float]]] | None = None,
+        width: int | None = None,
+        height: int | None = None,
+    ):
+        super().__init__()
+        given = sum(x is not None for x in (robot, joints, trajectory))
+        if given != 1:
+            raise CameraError(f"sim camera: give exactly one of robot, joints, trajectory (got {given})")
+        self._scene_arg = scene
+        self._robot = robot
+        self._joints_fn = joints
+        self._times: np.ndarray | None = None
+        self._traj: np.ndarray | None = None
+        if trajectory is not None:
+            times = np.asarray(trajectory[0], dtype=float).reshape(-1)
+            q = np.asarray(trajectory[1], dtype=float)
+            if q.ndim != 2 or q.shape != (times.size, 6) or not np.all(np.isfinite(q)) or times.size == 0:
+                raise CameraError(
+                    f"sim camera: trajectory needs N times and (N, 6) finite joint positions, "
+                    f"got {times.shape} and {q.shape}"
+                )
+            self._times, self._traj = times, q
+        self._size = (width, height)
+        self._index = 0
+        self._t0 = 0.0
+        self._sim: Any = None
+        self._renderer: Any = None
+
+    @property
+    def frame_count(self) -> int | None:
+        """Frames of a trajectory replay (None for an endless source)."""
+        return None if self._times is None else int(self._times.size)
+
+    def _open(self) -> None:
+        from sim.render import RgbdRenderer
+        from sim.scene import CAMERA_NAME, Simulation, build_model, load_scene
+
+        scene = load_scene(self._scene_arg) if isinstance(self._scene_arg, str) else self._scene_arg
+        model = build_model(scene)
+        self._sim = Simulation(scene, model)
+        w = self._size[0] or scene.camera.width_px
+        h = self._size[1] or scene.camera.height_px
+        self._renderer = RgbdRenderer(model, CAMERA_NAME, w, h, scene.camera.depth_range_m)
+
+    def _start(self) -> None:
+        self._index = 0
+        self._t0 = time.monotonic()
+
+    def _pose(self) -> tuple[np.ndarray, float]:
+        if self._traj is not None and self._times is not None:
+            if self._index >= self._times.size:
+                raise EndOfStream(f"sim camera: trajectory of {self._times.size} samples replayed")
+            q, t = self._traj[self._index], float(self._times[self._index])
+        elif self._robot is not None:
+            state = self._robot.state()
+            q, t = np.asarray(state.q_rad, dtype=float), float(state.timestamp_s)
+        else:
+            assert self._joints_fn is not None
+            q, t = np.asarray(self._joints_fn(), dtype=float), time.monotonic() - self._t0
+        if q.shape != (6,) or not np.all(np.isfinite(q)):
+            raise CameraError(f"sim camera: need 6 finite joint positions [rad], got {q}")
+        return q, t
+
+    def _read(self, timeout_s: float) -> Frame:
+        q, t = self._pose()
+        self._index += 1
+        self._sim.reset(q)
+        self._sim.data.time = t
+        frame = self._renderer.render(self._sim.data)
+        self._joints = tuple(float(x) for x in q)
+        return frame
+
+    def _close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        self._sim = None
