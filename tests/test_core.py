@@ -64,3 +64,34 @@ def test_bad_time_step_raises(primed):
     core, sc, target, _ = primed
     with pytest.raises(MeasurementError, match="time step"):
         core.step(sc.q0, 0.0, target, {}, y_d_px=sc.y_d_px)
+
+
+def test_sighting_box_contains_the_truth_for_any_camera_in_the_box():
+    """The obstacle box refined at first sighting is sound: it holds the true θ_O."""
+    from sim.kinematic import corner_camera, sample_camera
+    from vscbf_service import camera_model as cm
+
+    cfg = load_config()
+    core = ControlCore(cfg)
+    rng = np.random.default_rng(21)
+    widths = []
+    for i in range(400):
+        cam = (sample_camera(cfg.camera.bounds, rng) if i % 2
+               else corner_camera(cfg.camera.bounds, int(rng.integers(1024))))
+        flange = core.kin.state(Q_START + rng.normal(scale=0.2, size=6))
+        pixel, depth = rng.uniform([0, 0], [639, 479]), rng.uniform(0.06, 0.5)
+        R_c, t_c = cam.extrinsic
+        point = flange.R @ (R_c.T @ (np.linalg.solve(cam.K, np.r_[pixel, 1.0]) * depth - t_c)) + flange.xi
+        ws = np.array(cfg.workspace.point_box_m)
+        if np.any(point < ws[:, 0]) or np.any(point > ws[:, 1]):
+            continue  # Assumption 1: tracked points lie in the workspace box
+        y, z = cm.project(cam, flange, point)
+        # a measurement within the configured tolerances
+        y_meas = y + rng.uniform(-1, 1, 2) * cfg.workspace.sighting_pixel_tolerance_px
+        z_meas = z * (1 + rng.uniform(-0.5, 0.5) * cfg.workspace.sighting_depth_tolerance_rel)
+        box = core.sighting_box(flange, PointMeasurement(y_meas, z_meas))
+        assert box.contains(cm.theta_from_physical(cam, point), tol=1e-9)
+        widths.append(np.mean(box.hi - box.lo))
+    assert len(widths) > 100
+    # and it is tighter than the workspace box
+    assert np.median(widths) < 0.5 * np.mean(core.box.hi - core.box.lo)

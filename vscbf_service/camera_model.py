@@ -183,11 +183,8 @@ def project(
     return (camera.K @ p)[:2] / z, z
 
 
-def theta_box(bounds: CameraBoundsConfig, point_box_m: Intervals) -> IntervalArray:
-    """The box [θ_lo, θ_hi] that contains θ for every camera and point in the bounds.
-
-    Interval arithmetic through the same formulas as :func:`theta_from_physical`.
-    """
+def mount_rotation_box(bounds: CameraBoundsConfig) -> IntervalArray:
+    """Interval enclosure of R_fc = Rz(yaw) Ry(pitch) Rx(roll) over the mounting's angle box."""
     rot = [(interval_cos(lo, hi), interval_sin(lo, hi)) for lo, hi in bounds.mount_rpy_rad]
 
     def elementary(axis: int) -> IntervalArray:
@@ -201,8 +198,15 @@ def theta_box(bounds: CameraBoundsConfig, point_box_m: Intervals) -> IntervalArr
             lo[a, b], hi[a, b] = (slo, shi) if sgn > 0 else (-shi, -slo)
         return IntervalArray(lo, hi)
 
-    R_fc = (elementary(2) @ elementary(1) @ elementary(0)).intersect(-1.0, 1.0)
-    R_c = R_fc.transpose()
+    return (elementary(2) @ elementary(1) @ elementary(0)).intersect(-1.0, 1.0)
+
+
+def theta_box(bounds: CameraBoundsConfig, point_box_m: Intervals) -> IntervalArray:
+    """The box [θ_lo, θ_hi] that contains θ for every camera and point in the bounds.
+
+    Interval arithmetic through the same formulas as :func:`theta_from_physical`.
+    """
+    R_c = mount_rotation_box(bounds).transpose()
     p_fc = IntervalArray.of(*np.array(bounds.mount_xyz_m).T)
     t_c = -(R_c @ p_fc)
     K = IntervalArray.of(
@@ -220,3 +224,45 @@ def theta_box(bounds: CameraBoundsConfig, point_box_m: Intervals) -> IntervalArr
         lo.append(np.concatenate([outer.lo.ravel(), Om_k.lo, chi.lo[k : k + 1]]))
         hi.append(np.concatenate([outer.hi.ravel(), Om_k.hi, chi.hi[k : k + 1]]))
     return IntervalArray(np.concatenate(lo), np.concatenate(hi))
+
+
+def sighting_point_box(
+    bounds: CameraBoundsConfig,
+    flange: FlangeState,
+    y_px: np.ndarray,
+    depth_m: float,
+    *,
+    pixel_tol_px: float,
+    depth_tol_m: float,
+    depth_tol_rel: float,
+) -> Intervals:
+    """Where a point seen at pixel y with depth ᶜz can be, for every camera in the box.
+
+    ᵇx = R (R_fc ᶜz [(u − c_x)/f_x, (v − c_y)/f_y, 1] + p_fc) + ξ, evaluated in interval
+    arithmetic over the intrinsic and mounting boxes, with the pixel and the depth widened
+    by their tolerances. Sound: the true point of a measurement within tolerance lies in it.
+    """
+    u, v = float(y_px[0]), float(y_px[1])
+    z_lo = max(1e-6, depth_m * (1.0 - depth_tol_rel) - depth_tol_m)
+    z_hi = depth_m * (1.0 + depth_tol_rel) + depth_tol_m
+    z = IntervalArray.of(z_lo, z_hi)
+
+    def normalised(px: float, c: tuple[float, float], f: tuple[float, float]) -> IntervalArray:
+        offset = IntervalArray.of(px - pixel_tol_px - c[1], px + pixel_tol_px - c[0])
+        return offset * IntervalArray.of(1.0 / f[1], 1.0 / f[0])
+
+    ray = [normalised(u, bounds.cx_px, bounds.fx_px), normalised(v, bounds.cy_px, bounds.fy_px)]
+    p_cam = IntervalArray(
+        np.array([(ray[0] * z).lo, (ray[1] * z).lo, z.lo]).ravel(),
+        np.array([(ray[0] * z).hi, (ray[1] * z).hi, z.hi]).ravel(),
+    )
+    p_fc = IntervalArray.of(*np.array(bounds.mount_xyz_m).T)
+    p_flange = mount_rotation_box(bounds) @ p_cam + p_fc
+    point = IntervalArray.point(flange.R) @ p_flange + IntervalArray.point(flange.xi)
+    return tuple((float(lo), float(hi)) for lo, hi in zip(point.lo, point.hi, strict=True))
+
+
+def intersect_boxes(a: Intervals, b: Intervals) -> Intervals | None:
+    """Intersection of two axis-aligned boxes, None if they are disjoint."""
+    out = tuple((max(x[0], y[0]), min(x[1], y[1])) for x, y in zip(a, b, strict=True))
+    return None if any(lo > hi for lo, hi in out) else out

@@ -171,6 +171,19 @@ class WorkspaceConfig:
     """Where tracked points (target, obstacles) can be, in the robot base frame [m]."""
 
     point_box_m: Intervals = _intervals(3, ((-0.45, 0.45), (-0.55, 0.1), (-0.05, 0.5)))
+    #: refine each obstacle's point box at its first sighting: the point lies on the pixel's
+    #: ray at the measured depth, for every camera in the box (interval arithmetic)
+    refine_at_first_sighting: bool = True
+    #: measurement tolerances that refinement allows for [px], [m] and [relative]
+    sighting_pixel_tolerance_px: float = 2.0
+    sighting_depth_tolerance_m: float = 0.005
+    sighting_depth_tolerance_rel: float = 0.02
+
+    def _validate(self, ctx: _Context, key: str) -> None:
+        for name in ("sighting_pixel_tolerance_px", "sighting_depth_tolerance_m",
+                     "sighting_depth_tolerance_rel"):
+            if getattr(self, name) < 0:
+                raise ctx.error(f"{key}.{name}", f"must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)

@@ -88,7 +88,9 @@ class ControlCore:
 
     # -- estimators ---------------------------------------------------------------------
 
-    def initial_theta(self, flange: FlangeState, meas: PointMeasurement) -> np.ndarray:
+    def initial_theta(
+        self, flange: FlangeState, meas: PointMeasurement, box: IntervalArray | None = None
+    ) -> np.ndarray:
         """θ̂(0): the nominal camera and the point back-projected from its first sighting.
 
         The point ᵇx̂ = T_e T_fc (ᶜz K̂⁻¹ [y; 1]) is clipped into the workspace box, so
@@ -100,11 +102,32 @@ class ControlCore:
         p_flange = R_c.T @ (ray - t_c)
         point = flange.R @ p_flange + flange.xi
         point = np.clip(point, self.point_box[:, 0], self.point_box[:, 1])
-        return np.clip(cm.theta_from_physical(cam, point), self.box.lo, self.box.hi)
+        box = self.box if box is None else box
+        return np.clip(cm.theta_from_physical(cam, point), box.lo, box.hi)
 
-    def _estimator(self, name: str, flange: FlangeState, meas: PointMeasurement) -> AdaptiveEstimator:
+    def sighting_box(self, flange: FlangeState, meas: PointMeasurement) -> IntervalArray:
+        """The θ box of a point first seen now: its point box refined by the sighting.
+
+        The point lies on the measured pixel's ray at the measured depth for every camera
+        in the box (:func:`camera_model.sighting_point_box`); intersected with the
+        workspace box when they overlap. The box stays valid while the point is fixed in
+        the base frame, as obstacles are.
+        """
+        ws = self.cfg.workspace
+        seen = cm.sighting_point_box(
+            self.cfg.camera.bounds, flange, meas.y_px, meas.depth_m,
+            pixel_tol_px=ws.sighting_pixel_tolerance_px, depth_tol_m=ws.sighting_depth_tolerance_m,
+            depth_tol_rel=ws.sighting_depth_tolerance_rel,
+        )
+        point_box = cm.intersect_boxes(seen, ws.point_box_m) or seen
+        return cm.theta_box(self.cfg.camera.bounds, point_box)
+
+    def _estimator(
+        self, name: str, flange: FlangeState, meas: PointMeasurement, box: IntervalArray | None = None
+    ) -> AdaptiveEstimator:
+        box = self.box if box is None else box
         return AdaptiveEstimator(
-            self.initial_theta(flange, meas), self.box, self.K, self.gamma,
+            self.initial_theta(flange, meas, box), box, self.K, self.gamma,
             self.cfg.estimator.memory_size, self.cfg.estimator.min_leverage,
             self.image_size_px, name=name,
         )
@@ -172,9 +195,10 @@ class ControlCore:
             pm = PointMeasurement(np.asarray(m.center_px, dtype=float), m.point_depth_m)
             est = self.obstacles.get(name)
             if est is None:
-                est = self.obstacles[name] = self._estimator(name, flange, pm)
+                box = self.sighting_box(flange, pm) if self.cfg.workspace.refine_at_first_sighting else None
+                est = self.obstacles[name] = self._estimator(name, flange, pm, box)
             obstacle_status[name] = est.update_checked(r, pm.y_px, pm.depth_m, dt_s)
-            rows.append(ObstacleRow(name, m, est.theta))
+            rows.append(ObstacleRow(name, m, est.theta, est.box))
 
         # Nominal command.
         if dy is not None and self.target is not None:

@@ -38,6 +38,16 @@ class IntervalArray:
         return IntervalArray(np.asarray(lo, dtype=float), np.asarray(hi, dtype=float))
 
     @property
+    def mid3(self) -> np.ndarray:
+        """Midpoint of a 39-vector box as 3x13 (one row per projection row)."""
+        return (0.5 * (self.lo + self.hi)).reshape(3, -1)
+
+    @property
+    def half3(self) -> np.ndarray:
+        """Half-width of a 39-vector box as 3x13."""
+        return (0.5 * (self.hi - self.lo)).reshape(3, -1)
+
+    @property
     def shape(self) -> tuple[int, ...]:
         """Shape of the arrays."""
         return self.lo.shape

@@ -44,11 +44,16 @@ _OSQP_EXTRA: dict[str, object] = {}
 
 
 class ObstacleRow(NamedTuple):
-    """The inputs of one obstacle's CBF row: measurement and estimate."""
+    """The inputs of one obstacle's CBF row: measurement, estimate, and its θ box.
+
+    ``box`` is the obstacle's own box [θ_lo, θ_hi] (e.g. refined at its first sighting);
+    None uses the filter's box.
+    """
 
     name: str
     measurement: cbf.ObstacleMeasurement
     theta_hat: np.ndarray
+    box: IntervalArray | None = None
 
 
 class ConstraintReport(NamedTuple):
@@ -271,8 +276,14 @@ class SafetyFilter:
         c[:, 0] = kk * du
         c[:, 1] = kk * dv
         c[:, 2] = 1.0 - kk * (du * y[:, 0] + dv * y[:, 1])
-        exact_lin = (c @ self._mid3) @ P
-        beta = (np.abs(c) @ self._half3)[:, :_N_TAU]
+        if all(r.box is None for r in rows):
+            exact_lin = (c @ self._mid3) @ P
+            beta = (np.abs(c) @ self._half3)[:, :_N_TAU]
+        else:
+            mid3 = np.stack([self._mid3 if r.box is None else r.box.mid3 for r in rows])
+            half3 = np.stack([self._half3 if r.box is None else r.box.half3 for r in rows])
+            exact_lin = np.einsum("kb,kbl->kl", c, mid3) @ P
+            beta = np.einsum("kb,kbl->kl", np.abs(c), half3)[:, :_N_TAU]
         if self.mode == "paper":
             theta = np.array([r.theta_hat for r in rows]).reshape(k, 3, N_ROW)
             mode_lin = np.einsum("kb,kbl->kl", c, theta) @ P
