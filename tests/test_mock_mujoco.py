@@ -252,6 +252,15 @@ def test_protective_stop_is_seen_by_the_client_and_refuses_speedj(robot, client)
     assert info.value.reason == "not_running"
 
 
+def test_a_diverged_simulation_is_a_protective_stop(scene, model):
+    with _mock(scene, model, lockstep=True, rtde_port=None) as r:
+        r.backend.simulation.data.qvel[0] = math.nan  # what an unstable model would do
+        snap = r.step()
+        assert snap.values["safety_mode"] == SafetyMode.PROTECTIVE_STOP
+        assert any("diverged" in e for e in r.controller.events)
+        assert all(math.isfinite(v) for v in snap.values["actual_q"])
+
+
 def test_cb3_mode_steps_four_physics_steps_per_tick(scene, model):
     with _mock(scene, model, cb3=True, lockstep=True, rtde_port=None) as r:
         snap = r.step(10)

@@ -41,6 +41,12 @@ from sim.scene import ARM_JOINTS, SceneSpec, Simulation, load_scene
 DEFAULT_LIMIT_MARGIN_RAD = 0.01
 #: a joint moving slower than this does not count as moving outwards [rad/s]
 _MOVING_RAD_S = 1e-3
+#: MuJoCo's warnings that mean it found the state unusable and reset it
+_DIVERGENCE_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_BADQACC,
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+)
 
 
 class MuJoCoBackend(RobotBackend):
@@ -161,12 +167,13 @@ class MuJoCoBackend(RobotBackend):
     def step(self, dt_s: float) -> BackendState:
         """Advance the physics by ``dt_s`` [s]; report a position-limit violation."""
         with self.lock:
+            resets = self._divergences()
             self._sim.step(dt_s)
             q, qd = self._sim.q, self._sim.qd
             violation = ""
-            if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
-                # MuJoCo resets diverged data itself; make it a protective stop
-                violation = "the simulation diverged (non-finite joint state)"
+            if self._divergences() != resets or not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
+                # MuJoCo resets diverged data itself (the arm jumps): a protective stop
+                violation = "the simulation diverged (MuJoCo reset its state)"
                 self.halt()
             else:
                 outward = np.where(q < self._q_min, -1.0, np.where(q > self._q_max, 1.0, 0.0))
@@ -196,6 +203,10 @@ class MuJoCoBackend(RobotBackend):
                 self._sim.set_gripper(0.0 if value else self.gripper_open_m)
 
     # ------------------------------------------------------------------ helpers
+
+    def _divergences(self) -> int:
+        warning = self._sim.data.warning
+        return sum(int(warning[w].number) for w in _DIVERGENCE_WARNINGS)
 
     def _make_state(self, violation: str) -> BackendState:
         data = self._sim.data

@@ -4,6 +4,13 @@
 mode), either in real time on its own thread or, in lockstep mode, only when
 :meth:`MockRobot.step` is called (as fast as the caller likes, for tests). After
 every tick the RTDE server streams whatever is due.
+
+The backend comes from ``backend_factory``: :class:`KinematicBackend` by default (light,
+for tests), or the scene's UR3 in MuJoCo::
+
+    MockRobot(config, lambda: MuJoCoBackend(load_scene("paper")))
+
+(``sim.mock_robot.mujoco_backend``; the command line's default).
 """
 
 from __future__ import annotations
