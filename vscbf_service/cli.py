@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import math
 import sys
@@ -65,6 +66,10 @@ def _cmd_bench_control(args: argparse.Namespace) -> int:
     return 0
 
 
+#: modules that add subcommands of their own: each has ``register(subparsers)``
+_SUBCOMMAND_MODULES = ("sim.mock_robot.cli",)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -93,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--cycles", type=int, default=10_000)
     ctl.add_argument("--seed", type=int, default=0)
     ctl.set_defaults(func=_cmd_bench_control)
+
+    for name in _SUBCOMMAND_MODULES:
+        importlib.import_module(name).register(sub)
     return parser
 
 
