@@ -25,12 +25,13 @@ import signal
 import threading
 from collections.abc import Callable
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from sim.mock_robot.backend import RobotBackend
-from sim.mock_robot.kinematic import KinematicBackend
-from sim.mock_robot.server import MockRobot, MockRobotConfig
 from vscbf_service.errors import VscbfError
+
+if TYPE_CHECKING:  # imported when run, not when the parser is built
+    from sim.mock_robot.backend import RobotBackend
+    from sim.mock_robot.server import MockRobot, MockRobotConfig
 
 PROG = "vscbf-mock-robot"
 DESCRIPTION = "A URSim-like mock UR3: RTDE, secondary/real-time script ports, dashboard."
@@ -96,6 +97,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 def config_from_args(args: argparse.Namespace) -> MockRobotConfig:
     """Turn parsed arguments into a :class:`MockRobotConfig`."""
+    from sim.mock_robot.server import MockRobotConfig
+
     return MockRobotConfig(
         host=args.host,
         rtde_port=args.rtde_port,
@@ -115,6 +118,8 @@ def backend_factory(args: argparse.Namespace) -> Callable[[], RobotBackend]:
     (raises :class:`~vscbf_service.errors.ConfigError`).
     """
     if args.backend == "kinematic":
+        from sim.mock_robot.kinematic import KinematicBackend
+
         if args.scene is not None:
             _log.warning("--scene %s is ignored: the kinematic backend has no scene", args.scene)
         return KinematicBackend
@@ -128,6 +133,8 @@ def backend_factory(args: argparse.Namespace) -> Callable[[], RobotBackend]:
 
 def run(args: argparse.Namespace) -> int:
     """Run the mock robot until SIGINT or SIGTERM; return the exit status."""
+    from sim.mock_robot.server import MockRobot
+
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
