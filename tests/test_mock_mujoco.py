@@ -158,6 +158,24 @@ def test_set_gripper_closes_and_opens_the_sim_gripper(robot, client):
     assert _wait(lambda: backend.gripper_opening_m > open_m - 0.003, 2.0), backend.gripper_opening_m
 
 
+def test_rtde_tool_digital_output_drives_the_gripper_too(scene, model):
+    with _mock(scene, model, lockstep=True, rtde_port=None) as r:
+        backend = r.backend
+        r.controller.write_inputs({"tool_digital_output_mask": 0b10, "tool_digital_output": 0b11})
+        assert backend.tool_outputs == [False, True] and not backend.gripper_closed  # masked out
+        r.controller.write_inputs({"tool_digital_output_mask": 0b01, "tool_digital_output": 0b01})
+        assert backend.gripper_closed
+        snap = r.step(250)
+        assert backend.gripper_opening_m < 0.005
+        assert snap.values["actual_digital_output_bits"] == 0b11 << 16
+
+
+def test_a_period_that_is_not_whole_physics_steps_is_refused(scene, model):
+    backend = MuJoCoBackend(scene, model=model)
+    with pytest.raises(ValueError, match="whole number"):
+        backend.step(0.003)
+
+
 def test_actual_tcp_pose_is_pinocchios_flange_pose(robot, client, kin):
     _drive(client, (0.2, -0.2, 0.3, 0.2, -0.3, 0.4), 4.0, 0.3)
     for _ in range(5):

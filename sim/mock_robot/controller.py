@@ -73,7 +73,14 @@ class MockController:
                     regs.int_in[int(name.rsplit("_", 1)[1])] = int(value)  # type: ignore[arg-type]
                 elif name.startswith("input_double_register_"):
                     regs.double_in[int(name.rsplit("_", 1)[1])] = float(value)  # type: ignore[arg-type]
-                # other inputs (digital outputs, speed slider) are accepted and not modelled
+                # other inputs (standard outputs, speed slider) are accepted and not modelled
+            if "tool_digital_output" in values:
+                # the tool outputs an RTDE client sets directly: the bits its mask selects
+                bits = int(values["tool_digital_output"])  # type: ignore[arg-type]
+                mask = int(values.get("tool_digital_output_mask", 0))  # type: ignore[arg-type]
+                for i in (0, 1):
+                    if mask >> i & 1:
+                        self.backend.set_tool_digital_output(i, bool(bits >> i & 1))
 
     # ------------------------------------------------------------------ programs
 

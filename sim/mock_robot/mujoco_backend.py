@@ -7,7 +7,7 @@ acceleration of the leading axis, so what the mock reports is physics, not an
 integrator: servo lag, gravity-compensated dynamics, a gripper that stops on what
 it holds.
 
-Safety, as on the real controller: the joint *position limits* are the model's joint
+Safety, like the real controller's joint limits: the *position limits* are the model's joint
 ranges less ``limit_margin_rad`` (MuJoCo's own limits and the servo's ``actrange``
 would otherwise hold the joint softly at the range and nothing would be noticed). A
 joint past its limit and still commanded or moving outwards is a violation; the
@@ -15,7 +15,9 @@ controller turns it into a protective stop, the arm halts where it is, and comma
 back inside the range are accepted after the stop is unlocked.
 
 The tool digital output ``gripper_output`` drives the gripper: on closes the fingers
-(to 0 m, they stop on an object), off opens them to ``gripper_open_m``.
+(to 0 m, they stop on an object), off opens them to ``gripper_open_m``. The control
+program sets it (``set_tool_digital_out``), and so does an RTDE client that writes
+``tool_digital_output`` with its mask.
 
 :attr:`MuJoCoBackend.simulation` is the live physics, for a renderer that draws the
 camera from the same state; read it under :attr:`MuJoCoBackend.lock` when the mock
@@ -165,7 +167,16 @@ class MuJoCoBackend(RobotBackend):
             self._state = self._make_state("")
 
     def step(self, dt_s: float) -> BackendState:
-        """Advance the physics by ``dt_s`` [s]; report a position-limit violation."""
+        """Advance the physics by ``dt_s`` [s]; report a position-limit violation.
+
+        ``dt_s`` must be a whole number of physics steps, so that the controller's clock
+        stays the physics clock; raises ValueError otherwise.
+        """
+        steps = dt_s / self._sim.dt
+        if round(steps) < 1 or abs(steps - round(steps)) > 1e-6:
+            raise ValueError(
+                f"the motion period {dt_s} s is not a whole number of physics steps ({self._sim.dt} s)"
+            )
         with self.lock:
             resets = self._divergences()
             self._sim.step(dt_s)
