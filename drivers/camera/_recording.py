@@ -5,9 +5,11 @@ The two container readers (:mod:`._ros1`, :mod:`._rosbag2`) turn a file into a
 a generator of decoded frames (:class:`RawFrame`) in recording order. The
 pyrealsense2-like surface (:mod:`.rsbag`) and the camera source are built on that.
 
-Every problem with a file is a :class:`RecordingError` naming the file; it is a
-:class:`CameraError` for vscbf and a ``RuntimeError`` for code written for
-pyrealsense2 (which raises ``RuntimeError`` for unreadable files).
+Every problem with a file is a :class:`RecordingError` (a :class:`CameraError`) naming
+the file. It is deliberately not a ``RuntimeError``: code written for pyrealsense2
+ends its playback loop on ``RuntimeError``, and a corrupt file must not pass for the
+end of one. The end itself is :class:`EndOfRecording`, a ``RuntimeError`` as in
+pyrealsense2.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import numpy as np
 from vscbf_service.errors import CameraError
 
 
-class RecordingError(CameraError, RuntimeError):
+class RecordingError(CameraError):
     """A recording is missing, empty, truncated, corrupt, or in a layout that is not supported."""
 
     def __init__(self, path: str | Path, problem: str):
@@ -33,7 +35,7 @@ class RecordingError(CameraError, RuntimeError):
         super().__init__(f"{self.path}: {problem}")
 
 
-class EndOfRecording(RecordingError):  # noqa: N818 - an end, not an error; a RuntimeError as in pyrealsense2
+class EndOfRecording(RecordingError, RuntimeError):  # noqa: N818 - an end, not an error
     """Playback reached the end of the file (pyrealsense2 raises ``RuntimeError`` here too)."""
 
 

@@ -46,6 +46,17 @@ _ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 _FRAME_TOPICS = ("image/data", "image/data/compressed", "image/data/compressedDepth")
 
 
+def _database_size(header: bytes) -> int | None:
+    """Size [bytes] that a SQLite file's header promises (page size x page count), if it says."""
+    if len(header) < 100:
+        return None
+    page_size = int.from_bytes(header[16:18], "big")
+    page_size = 65536 if page_size == 1 else page_size
+    pages = int.from_bytes(header[28:32], "big")
+    change, valid_for = header[24:28], header[92:96]
+    return page_size * pages if pages and change == valid_for else None
+
+
 class Rosbag2Recording(Recording):
     """An open rosbag2 .db3 recording."""
 
@@ -55,8 +66,14 @@ class Rosbag2Recording(Recording):
         self.path = path
         self._db: sqlite3.Connection | None = None
         self._ts = get_typestore(Stores.ROS2_HUMBLE)
-        if path.stat().st_size == 0:
+        size = path.stat().st_size
+        if size == 0:
             raise self.error("the file is empty (no SQLite database)")
+        with open(path, "rb") as fh:
+            header = fh.read(100)
+        expected = _database_size(header)
+        if expected is not None and size < expected:
+            raise self.error(f"truncated: {size} bytes, the SQLite header says {expected}")
         try:
             self._db = db = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
             tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}

@@ -103,7 +103,7 @@ _DEFAULT_TIMEOUT_MS = 5000
 def open_recording(path: str | Path) -> Recording:
     """Open a RealSense recording, picking the reader by the file's first bytes.
 
-    Raises :class:`RecordingError` (a CameraError and a RuntimeError) naming the file and
+    Raises :class:`RecordingError` (a CameraError) naming the file and
     the problem: missing, empty, not a recording, truncated or corrupt.
     """
     p = Path(path)
@@ -476,7 +476,7 @@ class pipeline:  # noqa: N801
         self._held: composite_frame | None = None
 
     def start(self, cfg: config | None = None) -> pipeline_profile:
-        """Open the configured file and start playback; RuntimeError (RecordingError) if unusable."""
+        """Open the configured file and start playback; :class:`RecordingError` if it is unusable."""
         if self._recording is not None:
             raise RuntimeError("pipeline already started")
         if cfg is None or cfg._file is None:

@@ -1,0 +1,247 @@
+"""drivers.camera.rsbag: recordings made by librealsense itself, read back without it."""
+
+from __future__ import annotations
+
+import sqlite3
+
+import numpy as np
+import pytest
+from fixtures.realsense_envs import make_recording
+
+from drivers.camera import rsbag as rs
+from vscbf_service.errors import CameraError
+
+FRAMES = 5
+
+# (librealsense version, file suffix, options)
+RECORDINGS = {
+    "bag-2.57": ("2.57", ".bag", ()),
+    "bag-2.57-bgr8": ("2.57", ".bag", ("--color-format", "bgr8")),
+    "db3-2.59-png": ("2.59", ".db3", ()),
+    "db3-2.59-png-bgr8": ("2.59", ".db3", ("--color-format", "bgr8")),
+    "db3-2.59-raw": ("2.59", ".db3", ("--no-compression",)),
+}
+
+
+@pytest.fixture(scope="module", params=sorted(RECORDINGS))
+def recording(request, tmp_path_factory):
+    version, suffix, options = RECORDINGS[request.param]
+    path = tmp_path_factory.mktemp(request.param) / f"rec{suffix}"
+    expected = make_recording(version, path, "--frames", str(FRAMES), *options)
+    return path, expected, options
+
+
+def play(path, repeat=False, real_time=False):
+    cfg = rs.config()
+    cfg.enable_device_from_file(str(path), repeat_playback=repeat)
+    pipe = rs.pipeline()
+    profile = pipe.start(cfg)
+    profile.get_device().as_playback().set_real_time(real_time)
+    return pipe, profile
+
+
+def drain(pipe, limit=100):
+    out = []
+    for _ in range(limit):
+        try:
+            out.append(pipe.wait_for_frames(1000))
+        except RuntimeError:
+            return out
+    raise AssertionError("playback did not end")
+
+
+def test_frames_read_back_exactly(recording):
+    path, expected, options = recording
+    pipe, _profile = play(path)
+    sets = drain(pipe)
+    pipe.stop()
+    assert len(sets) == FRAMES
+    bgr = "bgr8" in options
+    for i, fs in enumerate(sets):
+        depth, color = fs.get_depth_frame(), fs.get_color_frame()
+        raw = np.asanyarray(depth.get_data())
+        assert raw.dtype == np.uint16 and raw.shape == expected["depth"][i].shape
+        assert np.max(np.abs(raw.astype(int) - expected["depth"][i].astype(int))) <= 1
+        pixels = np.asanyarray(color.get_data())
+        want = expected["color"][i][..., ::-1] if bgr else expected["color"][i]
+        np.testing.assert_array_equal(pixels, want)
+        assert color.profile.format() is (rs.format.bgr8 if bgr else rs.format.rgb8)
+        assert depth.get_frame_number() == color.get_frame_number() == expected["frame_number"][i]
+        assert depth.get_timestamp() == pytest.approx(expected["timestamp_ms"][i], abs=1e-3)
+        assert depth.get_units() == pytest.approx(float(np.float32(expected["depth_units"])), rel=1e-6)
+        x, y = 5, 3
+        assert depth.get_distance(x, y) == pytest.approx(raw[y, x] * depth.get_units())
+
+
+def test_intrinsics_and_units_as_recorded(recording):
+    path, expected, _options = recording
+    pipe, profile = play(path)
+    for s, key, model in (
+        (rs.stream.depth, "depth_intrinsics", rs.distortion.brown_conrady),
+        (rs.stream.color, "color_intrinsics", rs.distortion.inverse_brown_conrady),
+    ):
+        k = profile.get_stream(s).as_video_stream_profile().intrinsics
+        want = expected[key]
+        assert (k.width, k.height) == (int(want[0]), int(want[1]))
+        np.testing.assert_allclose([k.fx, k.fy, k.ppx, k.ppy], want[2:6], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(k.coeffs, want[6:11], rtol=0, atol=1e-7)
+        assert k.model is model
+    fs = pipe.wait_for_frames(1000)
+    k = fs.get_color_frame().profile.as_video_stream_profile().intrinsics
+    assert k.width == int(expected["color_intrinsics"][0])
+    scale = profile.get_device().first_depth_sensor().get_depth_scale()
+    assert scale == pytest.approx(float(expected["depth_units"]), rel=1e-6)
+    pipe.stop()
+
+
+def test_end_of_file_raises_runtime_error_and_repeat_loops(recording):
+    path, expected, _options = recording
+    pipe, _ = play(path)
+    drain(pipe)
+    with pytest.raises(RuntimeError, match="end of recording"):
+        pipe.wait_for_frames(100)
+    ok, _fs = pipe.try_wait_for_frames(100)
+    assert not ok
+    pipe.stop()
+    pipe, _ = play(path, repeat=True)
+    numbers = [pipe.wait_for_frames(1000).get_frame_number() for _ in range(2 * FRAMES + 1)]
+    pipe.stop()
+    first = list(expected["frame_number"])
+    assert numbers == first + first + first[:1]
+
+
+def test_real_time_playback_delivers_every_frame(recording):
+    path, _expected, _options = recording
+    pipe, profile = play(path, real_time=True)
+    assert profile.get_device().is_real_time()
+    assert len(drain(pipe)) == FRAMES
+    pipe.stop()
+
+
+def test_enable_one_stream(recording):
+    path, _expected, _options = recording
+    cfg = rs.config()
+    cfg.enable_device_from_file(str(path), repeat_playback=False)
+    cfg.enable_stream(rs.stream.color)
+    pipe = rs.pipeline()
+    profile = pipe.start(cfg)
+    assert [p.stream_type() for p in profile.get_streams()] == [rs.stream.color]
+    fs = pipe.wait_for_frames(1000)
+    assert fs.get_depth_frame() is None and fs.get_color_frame() is not None
+    pipe.stop()
+
+
+# ----------------------------------------------------------------------- bad files
+
+
+def read_all(path):
+    pipe, _ = play(path)
+    try:
+        drain(pipe)
+    finally:
+        pipe.stop()
+
+
+def assert_clear_error(path, match):
+    with pytest.raises(CameraError, match=match) as info:
+        read_all(path)
+    assert str(path) in str(info.value)
+    # not a RuntimeError: pyrealsense2-style loops end on RuntimeError, corruption must not
+    assert not isinstance(info.value, RuntimeError)
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory):
+    path = tmp_path_factory.mktemp("bag") / "rec.bag"
+    make_recording("2.57", path, "--frames", "3")
+    return path
+
+
+@pytest.fixture(scope="module")
+def db3(tmp_path_factory):
+    path = tmp_path_factory.mktemp("db3") / "rec.db3"
+    make_recording("2.59", path, "--frames", "3")
+    return path
+
+
+def test_missing_and_empty_files(tmp_path):
+    assert_clear_error(tmp_path / "nope.bag", "no such file")
+    for name in ("empty.bag", "empty.db3"):
+        (tmp_path / name).write_bytes(b"")
+        assert_clear_error(tmp_path / name, "empty")
+
+
+def test_not_a_recording(tmp_path):
+    path = tmp_path / "junk.bag"
+    path.write_bytes(b"hello, this is not a bag" * 10)
+    assert_clear_error(path, "not a RealSense recording")
+
+
+@pytest.mark.parametrize("keep", [0.02, 0.3, 0.6, 0.95])
+def test_truncated_bag(bag, tmp_path, keep):
+    data = bag.read_bytes()
+    path = tmp_path / "cut.bag"
+    path.write_bytes(data[: int(len(data) * keep)])
+    assert_clear_error(path, "bag")
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_corrupt_bag(bag, tmp_path, seed):
+    data = bytearray(bag.read_bytes())
+    rng = np.random.default_rng(seed)
+    start = len(data) // 3
+    data[start : start + 4000] = rng.integers(0, 256, 4000, dtype=np.uint8).tobytes()
+    path = tmp_path / "bad.bag"
+    path.write_bytes(bytes(data))
+    try:
+        read_all(path)
+    except CameraError as error:
+        assert str(path) in str(error)
+    # random bytes may land in pixel data only: then reading succeeds, which is fine
+
+
+@pytest.mark.parametrize("keep", [0.1, 0.5, 0.9])
+def test_truncated_db3(db3, tmp_path, keep):
+    data = db3.read_bytes()
+    path = tmp_path / "cut.db3"
+    path.write_bytes(data[: int(len(data) * keep)])
+    assert_clear_error(path, "db3|SQLite|database|recording|messages")
+
+
+def test_db3_with_corrupt_frame(db3, tmp_path):
+    path = tmp_path / "bad.db3"
+    path.write_bytes(db3.read_bytes())
+    with sqlite3.connect(path) as con:
+        (topic_id,) = con.execute("SELECT id FROM topics WHERE name LIKE '%Color_0/image/data%'").fetchone()
+        con.execute("UPDATE messages SET data = ? WHERE topic_id = ?", (b"\x00\x01\x00\x00garbage", topic_id))
+    assert_clear_error(path, "corrupt|cannot decode")
+
+
+def test_db3_without_messages(db3, tmp_path):
+    path = tmp_path / "none.db3"
+    path.write_bytes(db3.read_bytes())
+    with sqlite3.connect(path) as con:
+        con.execute("DELETE FROM messages")
+    assert_clear_error(path, "no messages")
+
+
+def test_db3_zstd_is_refused(db3, tmp_path):
+    path = tmp_path / "zstd.db3"
+    path.write_bytes(db3.read_bytes())
+    with sqlite3.connect(path) as con:
+        con.execute("UPDATE messages SET data = ? || data", (b"\x28\xb5\x2f\xfd",))
+    assert_clear_error(path, "zstd")
+
+
+def test_ros1_bag_that_is_not_realsense(tmp_path):
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    path = tmp_path / "other.bag"
+    with Writer(path) as writer:
+        conn = writer.add_connection("/chatter", "std_msgs/msg/String", typestore=ts)
+        writer.write(
+            conn, 1, ts.serialize_ros1(ts.types["std_msgs/msg/String"](data="hi"), "std_msgs/msg/String")
+        )
+    assert_clear_error(path, "no /file_version")
