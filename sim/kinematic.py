@@ -305,3 +305,53 @@ def default_scenario(
     else:
         camera = sample_camera(cfg.camera.bounds, np.random.default_rng(seed))
     return scenario_for_camera(cfg, camera, with_obstacles=with_obstacles)
+
+
+def proof_cameras(n_seeds: int = 24, n_corners: int = 32) -> list[tuple[str, int]]:
+    """The cameras of the kinematic proof: seeded draws and corners of the box.
+
+    Corners 0, 1023, 341 and 682 (all lo, all hi, alternating) come first, then
+    corners drawn without repetition from a fixed generator.
+    """
+    fixed = [0, 1023, 341, 682]
+    rest = [int(c) for c in np.random.default_rng(7).choice(1024, 64, replace=False) if c not in fixed]
+    corners = (fixed + rest)[:n_corners]
+    return [("seed", s) for s in range(n_seeds)] + [("corner", c) for c in corners]
+
+
+def proof_sweep(
+    cfg: VscbfConfig, cameras: Sequence[tuple[str, int]], kinematics: UR3Kinematics | None = None
+) -> dict[str, object]:
+    """Run the kinematic proof (exact, paper, off) for each camera; aggregate the figures."""
+    kin = kinematics if kinematics is not None else UR3Kinematics(cfg.robot.flange_frame)
+    rows = []
+    for kind, k in cameras:
+        cam = (sample_camera(cfg.camera.bounds, np.random.default_rng(k)) if kind == "seed"
+               else corner_camera(cfg.camera.bounds, k))
+        scenario = scenario_for_camera(cfg, cam, kinematics=kin)
+        runs = {m: run_kinematic(cfg, scenario, mode=m, kinematics=kin) for m in ("exact", "paper", "off")}
+        rows.append({
+            "camera": f"{kind}{k}",
+            **{f"{m}_{key}": runs[m].summary()[key] for m in runs
+               for key in ("final_pixel_error_px", "time_to_goal_s", "min_h", "theta_rel_err_final")},
+        })
+
+    def arr(key: str) -> np.ndarray:
+        return np.array([r[key] for r in rows], dtype=float)
+
+    exact_t, paper_t = arr("exact_time_to_goal_s"), arr("paper_time_to_goal_s")
+    return {
+        "cameras": len(rows),
+        "exact_converged": int(np.sum(arr("exact_final_pixel_error_px") < 0.5)),
+        "exact_theta_below_1pct": int(np.sum(arr("exact_theta_rel_err_final") < 0.01)),
+        "exact_theta_rel_err_max": float(arr("exact_theta_rel_err_final").max()),
+        "exact_min_h": float(arr("exact_min_h").min()),
+        "exact_h_negative": int(np.sum(arr("exact_min_h") < 0)),
+        "off_h_negative": int(np.sum(arr("off_min_h") < 0)),
+        "paper_reached_goal": int(np.sum(np.isfinite(paper_t))),
+        "exact_no_later_than_paper": int(np.sum(exact_t <= paper_t)),
+        "exact_time_to_goal_median_s": float(np.median(exact_t)),
+        "off_time_to_goal_median_s": float(np.median(arr("off_time_to_goal_s"))),
+        "paper_time_to_goal_median_s": float(np.median(paper_t)),
+        "rows": rows,
+    }

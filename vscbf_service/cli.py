@@ -38,6 +38,15 @@ def _cmd_demo_kinematic(args: argparse.Namespace) -> int:
     from vscbf_service.plots import plot_kinematic_run
 
     cfg = load_config(args.config)
+    if args.sweep:
+        from sim.kinematic import proof_cameras, proof_sweep
+
+        result = proof_sweep(cfg, proof_cameras(args.sweep_seeds, args.sweep_corners))
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "sweep.json").write_text(_dump(result))
+        print(_dump({k: v for k, v in result.items() if k != "rows"}))
+        return 0
     modes = ["exact", "paper", "off"] if args.mode == "all" else [args.mode]
     scenario = default_scenario(cfg, seed=args.seed)
     out = Path(args.out)
@@ -89,6 +98,10 @@ def build_parser() -> argparse.ArgumentParser:
     kin.add_argument("--seed", type=int, default=0, help="seed of the miscalibrated true camera")
     kin.add_argument("--max-time", type=float, default=25.0, help="simulated time limit [s]")
     kin.add_argument("--out", default="runs/demo-kinematic", help="output directory")
+    kin.add_argument("--sweep", action="store_true",
+                     help="run the proof over many cameras of the box and print the aggregate")
+    kin.add_argument("--sweep-seeds", type=int, default=24, help="random cameras in the sweep")
+    kin.add_argument("--sweep-corners", type=int, default=32, help="box corners in the sweep")
     kin.set_defaults(func=_cmd_demo_kinematic)
 
     bench = sub.add_parser("bench", help="benchmarks (print one JSON object)")
