@@ -44,10 +44,12 @@ DEFAULT_LIMIT_MARGIN_RAD = 0.01
 #: a joint moving slower than this does not count as moving outwards [rad/s]
 _MOVING_RAD_S = 1e-3
 #: MuJoCo's warnings that mean it found the state unusable and reset it
-_DIVERGENCE_WARNINGS = (
-    mujoco.mjtWarning.mjWARN_BADQACC,
-    mujoco.mjtWarning.mjWARN_BADQPOS,
-    mujoco.mjtWarning.mjWARN_BADQVEL,
+_DIVERGENCE_WARNINGS = np.array(
+    [
+        int(mujoco.mjtWarning.mjWARN_BADQACC),
+        int(mujoco.mjtWarning.mjWARN_BADQPOS),
+        int(mujoco.mjtWarning.mjWARN_BADQVEL),
+    ]
 )
 
 
@@ -182,14 +184,14 @@ class MuJoCoBackend(RobotBackend):
             self._sim.step(dt_s)
             q, qd = self._sim.q, self._sim.qd
             violation = ""
-            if self._divergences() != resets or not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
+            if self._divergences() != resets or not np.isfinite(q.sum() + qd.sum()):
                 # MuJoCo resets diverged data itself (the arm jumps): a protective stop
                 violation = "the simulation diverged (MuJoCo reset its state)"
                 self.halt()
             else:
-                outward = np.where(q < self._q_min, -1.0, np.where(q > self._q_max, 1.0, 0.0))
+                outward = (q > self._q_max).astype(float) - (q < self._q_min)
                 pushing = np.maximum(self._target_qd * outward, qd * outward - _MOVING_RAD_S) > 0
-                if np.any(pushing):
+                if pushing.any():
                     joint = int(np.argmax(pushing))
                     lo, hi = self._q_min[joint], self._q_max[joint]
                     violation = (
@@ -216,19 +218,18 @@ class MuJoCoBackend(RobotBackend):
     # ------------------------------------------------------------------ helpers
 
     def _divergences(self) -> int:
-        warning = self._sim.data.warning
-        return sum(int(warning[w].number) for w in _DIVERGENCE_WARNINGS)
+        return int(self._sim.data.warning.number[_DIVERGENCE_WARNINGS].sum())
 
     def _make_state(self, violation: str) -> BackendState:
         data = self._sim.data
-        q = tuple(float(v) for v in data.qpos[self._qadr])
+        q = data.qpos[self._qadr]
         return BackendState(
-            q_rad=q,
-            qd_rad_s=tuple(float(v) for v in data.qvel[self._dadr]),
+            q_rad=tuple(q.tolist()),
+            qd_rad_s=tuple(data.qvel[self._dadr].tolist()),
             # the servo's position reference and the ramped velocity command: what
             # the motion controller aims at now
-            target_q_rad=tuple(float(v) for v in data.act[self._actadr]),
-            target_qd_rad_s=tuple(float(v) for v in data.ctrl[self._act_ids]),
+            target_q_rad=tuple(data.act[self._actadr].tolist()),
+            target_qd_rad_s=tuple(data.ctrl[self._act_ids].tolist()),
             tcp_pose=self._tcp_pose(q),
             limit_violation=violation,
         )

@@ -29,5 +29,4 @@ class TCPPoseModel:
     def __call__(self, q_rad: Sequence[float] | np.ndarray) -> tuple[float, ...]:
         """Return ``(x, y, z, rx, ry, rz)`` [m, rad] of the flange at ``q`` [rad]."""
         R, p = self.kinematics.flange_pose(np.asarray(q_rad, dtype=float))
-        rotvec = pin.log3(R)
-        return (*(float(v) for v in p), *(float(v) for v in rotvec))
+        return (*p.tolist(), *pin.log3(R).tolist())
