@@ -128,18 +128,22 @@ def test_speedj_through_the_client_moves_the_mujoco_joints(robot, client):
 
 def test_stopj_brings_the_arm_to_rest_at_the_deceleration(robot, client):
     _drive(client, (0.0, 0.0, 0.0, 0.0, 0.0, 0.6), 6.0, 0.3)
-    moving = client.state()
-    assert moving.qd_rad_s[5] == pytest.approx(0.6, abs=0.02)
+    assert client.state().qd_rad_s[5] == pytest.approx(0.6, abs=0.02)
     seq = client.stopj(2.0)
-    client.wait_for_state(after_seq=seq)
-    t_stop = client.state().timestamp_s
-    assert _wait(lambda: max(abs(v) for v in client.state().qd_rad_s) < 1e-3, 2.0)
-    stopped = client.state()
-    # 0.6 rad/s at 2 rad/s²: 0.3 s, plus the servo's settling
-    assert stopped.timestamp_s - t_stop == pytest.approx(0.3, abs=0.12)
-    time.sleep(0.2)
-    rest = client.state()
-    np.testing.assert_allclose(rest.q_rad, stopped.q_rad, atol=2e-3)
+    first = client.wait_for_state(after_seq=seq)
+    t_stop = first.timestamp_s
+    states = [first]
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline:
+        states.append(client.wait_for_state(timeout_s=0.5))
+    for s in states:  # 0.6 rad/s down at 2 rad/s²: on the ramp, within the servo's lag
+        dt = s.timestamp_s - t_stop
+        ramp = max(0.0, 0.6 - 2.0 * dt)
+        assert s.qd_rad_s[5] == pytest.approx(ramp, abs=0.06), f"at {dt:.3f} s"
+    rest = states[-1]
+    assert rest.timestamp_s - t_stop > 0.6
+    assert max(abs(v) for v in rest.qd_rad_s) < 1e-3
+    assert client.wait_for_state().q_rad == pytest.approx(rest.q_rad, abs=1e-4)  # and stays
 
 
 def test_set_gripper_closes_and_opens_the_sim_gripper(robot, client):
