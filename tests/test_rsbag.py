@@ -245,3 +245,21 @@ def test_ros1_bag_that_is_not_realsense(tmp_path):
             conn, 1, ts.serialize_ros1(ts.types["std_msgs/msg/String"](data="hi"), "std_msgs/msg/String")
         )
     assert_clear_error(path, "no /file_version")
+
+
+def test_align_to_color(recording):
+    path, expected, _options = recording
+    pipe, _profile = play(path)
+    fs = rs.align(rs.stream.color).process(pipe.wait_for_frames(1000))
+    pipe.stop()
+    depth, color = fs.get_depth_frame(), fs.get_color_frame()
+    raw = np.asanyarray(depth.get_data())
+    k = depth.profile.as_video_stream_profile().intrinsics
+    kc = color.profile.as_video_stream_profile().intrinsics
+    assert (k.fx, k.fy, k.ppx, k.ppy) == (kc.fx, kc.fy, kc.ppx, kc.ppy)
+    assert raw.shape == np.asanyarray(color.get_data()).shape[:2]
+    assert depth.get_units() == pytest.approx(float(expected["depth_units"]), rel=1e-6)
+    # a plane of constant depth maps to the same depth
+    assert set(np.unique(raw[raw > 0])) <= set(np.unique(expected["depth"][0]))
+    with pytest.raises(RuntimeError, match="colour only"):
+        rs.align(rs.stream.depth)

@@ -132,11 +132,14 @@ def draw(result: Any, frame: Any, path: Path) -> None:
     for obs in result.visible_obstacles():
         y = tuple(int(x) for x in np.rint(obs.y_px))
         cv2.circle(img, y, math.ceil(obs.r_px), (0, 0, 255), 1)
-    depth = np.nan_to_num(frame.depth_m, nan=0.0)
-    top = float(np.nanmax(frame.depth_m)) if frame.valid_depth.any() else 1.0
-    depth8 = np.clip(depth / max(top, 1e-6) * 255, 0, 255).astype(np.uint8)
+    valid = frame.valid_depth
+    near, far = (
+        (float(np.min(frame.depth_m[valid])), float(np.max(frame.depth_m[valid]))) if valid.any() else (0, 1)
+    )
+    depth = np.nan_to_num(frame.depth_m, nan=far)
+    depth8 = np.clip((far - depth) / max(far - near, 1e-6) * 255, 0, 255).astype(np.uint8)  # near is hot
     depth_img = cv2.applyColorMap(depth8, cv2.COLORMAP_TURBO)
-    depth_img[~frame.valid_depth] = 0
+    depth_img[~valid] = 0
     if not cv2.imwrite(str(path), np.hstack([img, depth_img])):
         raise VscbfError(f"{path}: cannot write the plot")
 

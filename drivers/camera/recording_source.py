@@ -3,7 +3,7 @@
 Plays the file through :mod:`drivers.camera.rsbag` (no librealsense) and turns each
 frameset into a :class:`Frame`: colour to RGB, depth to metres (NaN where the sensor
 had no return) aligned to colour (in software when the depth stream's geometry
-differs from colour's), device timestamp in seconds. Framesets without both a depth
+differs from colour's, with :class:`rsbag.align`), device timestamp in seconds. Framesets without both a depth
 and a colour frame are skipped. Joint states recorded by :mod:`.recorder` are
 reported in :attr:`joint_positions_rad` (the latest at or before each frame).
 """
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.camera import rsbag
-from drivers.camera._align import align_depth_to_color, same_geometry, to_intrinsics
+from drivers.camera._align import to_intrinsics
 from drivers.camera._recording import Recording
 from drivers.camera.recorder import JOINT_STATES_TOPIC
 from drivers.camera.source import CameraSource, EndOfStream
@@ -39,6 +39,7 @@ class RecordingSource(CameraSource):
         self.real_time = real_time
         self.repeat = repeat
         self._pipe: rsbag.pipeline | None = None
+        self._align = rsbag.align(rsbag.stream.color)
         self._joint_times: list[int] = []
         self._joint_q: list[tuple[float, ...]] = []
 
@@ -51,7 +52,7 @@ class RecordingSource(CameraSource):
         pipe = rsbag.pipeline()
         profile = pipe.start(cfg)
         profile.get_device().set_real_time(self.real_time)
-        rec: Recording = pipe._recording_or_raise()
+        rec: Recording = pipe.recording
         if not any(s.kind.value == "Depth" for s in rec.streams) or not any(
             s.kind.value == "Color" for s in rec.streams
         ):
@@ -75,6 +76,7 @@ class RecordingSource(CameraSource):
                 raise
             except RuntimeError as error:
                 raise CameraError(f"{self.path}: no frame within {timeout_s:.3f} s") from error
+            fs = self._align.process(fs)
             depth, color = fs.get_depth_frame(), fs.get_color_frame()
             if depth is not None and color is not None:
                 return self._frame(depth, color)
@@ -83,11 +85,8 @@ class RecordingSource(CameraSource):
 
     def _frame(self, depth: rsbag.depth_frame, color: rsbag.video_frame) -> Frame:
         units = depth.get_units()
-        color_k = to_intrinsics(color.profile._spec.intrinsics)
-        depth_k = to_intrinsics(depth.profile._spec.intrinsics)
+        color_k = to_intrinsics(color.profile.spec.intrinsics)
         raw = depth.get_data()
-        if not same_geometry(depth_k, color_k):
-            raw = align_depth_to_color(raw, units, depth_k, color_k)
         pixels = color.get_data()
         fmt = color.profile.format()
         if fmt in (rsbag.format.bgr8, rsbag.format.bgra8):
@@ -96,7 +95,7 @@ class RecordingSource(CameraSource):
             pixels = pixels[..., :3]
         elif fmt is not rsbag.format.rgb8:
             raise CameraError(f"{self.path}: colour format {fmt.name} is not supported")
-        t_ns = color._raw.time_ns
+        t_ns = color.raw.time_ns
         i = bisect.bisect_right(self._joint_times, t_ns) - 1
         self._joints = self._joint_q[i] if i >= 0 else None
         return Frame(

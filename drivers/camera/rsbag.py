@@ -55,6 +55,7 @@ from drivers.camera._recording import (
 __all__ = [
     "EndOfRecording",
     "RecordingError",
+    "align",
     "composite_frame",
     "config",
     "depth_frame",
@@ -184,6 +185,11 @@ class stream_profile:  # noqa: N801
         """Always True (only video streams are played)."""
         return True
 
+    @property
+    def spec(self) -> StreamSpec:
+        """The recorded stream's description (a vscbf extension)."""
+        return self._spec
+
     def as_video_stream_profile(self) -> video_stream_profile:
         """The same profile as a video stream profile."""
         return video_stream_profile(self._spec, self._uid)
@@ -227,6 +233,11 @@ class frame:  # noqa: N801
         self._raw = raw
         self._profile = profile
         self._units = depth_units_m
+
+    @property
+    def raw(self) -> RawFrame:
+        """The decoded frame with its time in the recording (a vscbf extension)."""
+        return self._raw
 
     def get_data(self) -> np.ndarray:
         """The pixels, read-only: (h, w) uint16 raw depth or (h, w, c) uint8 in the recorded format."""
@@ -366,6 +377,40 @@ class composite_frame:  # noqa: N801
         return self._frames[0].get_timestamp()
 
 
+class align:  # noqa: N801
+    """Depth aligned to another stream (``rs.align``), in software; see :mod:`._align`.
+
+    Only alignment to colour is supported, with identity depth-to-colour extrinsics
+    (the recorded ``tf`` transforms are not read): exact for streams that share an
+    optical centre, about the stereo baseline's parallax off for a raw D435i recording.
+    """
+
+    def __init__(self, align_to: stream):
+        if align_to is not stream.color:
+            raise RuntimeError(f"rsbag.align supports aligning to colour only, not {align_to.name}")
+        self._to = align_to
+
+    def process(self, frames: composite_frame) -> composite_frame:
+        """The same set with its depth frame re-projected into the colour frame's pixels."""
+        from dataclasses import replace
+
+        from drivers.camera._align import align_depth_to_color, same_geometry, to_intrinsics
+
+        depth, color = frames.get_depth_frame(), frames.get_color_frame()
+        if depth is None or color is None:
+            return frames
+        d_spec, c_spec = depth.profile.spec, color.profile.spec
+        depth_k, color_k = to_intrinsics(d_spec.intrinsics), to_intrinsics(c_spec.intrinsics)
+        if same_geometry(depth_k, color_k):
+            return frames
+        data = align_depth_to_color(depth.get_data(), depth.get_units(), depth_k, color_k)
+        data.flags.writeable = False
+        spec = replace(d_spec, intrinsics=c_spec.intrinsics)
+        raw = replace(depth.raw, stream=spec, data=data)
+        aligned = video_frame(raw, video_stream_profile(spec, depth.profile.unique_id()), depth._units)
+        return composite_frame([aligned if f.is_depth_frame() else f for f in frames])
+
+
 class depth_sensor:  # noqa: N801
     """The recorded depth sensor (``rs.depth_sensor``)."""
 
@@ -500,6 +545,11 @@ class pipeline:  # noqa: N801
         self._profiles = {s.name: video_stream_profile(s, uid) for uid, s in enumerate(chosen, start=1)}
         self._rewind()
         return pipeline_profile(self, list(self._profiles.values()))
+
+    @property
+    def recording(self) -> Recording:
+        """The open recording (a vscbf extension); RuntimeError before start()."""
+        return self._recording_or_raise()
 
     def get_active_profile(self) -> pipeline_profile:
         """The profile of the running playback."""
