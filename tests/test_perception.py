@@ -2,6 +2,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import cv2
 import mujoco
 import numpy as np
 import pinocchio as pin
@@ -16,6 +17,7 @@ from vscbf_service.perception import (
     Perception,
     PerceptionConfig,
     RegionSource,
+    _diagonal_centre,
     detect_markers,
     feature_point,
     fit_support_plane,
@@ -136,12 +138,21 @@ def _ik_down(kin, p):
     return q
 
 
-@pytest.fixture(scope="module")
-def rendered():
+#: arm poses [rad] that see two or three obstacles of the paper scene (and the object)
+OBSTACLE_VIEWS = {
+    "two": None,  # straight down from flange position (0.1, -0.3, 0.45) m, see _ik_down
+    "three": [1.9707, -2.0881, 1.1636, -1.0961, -1.7516, 0.0238],
+    "all_markers": [1.7648, -2.209, 1.6579, -1.4983, -1.5333, 0.4384],
+}
+
+
+@pytest.fixture(scope="module", params=sorted(OBSTACLE_VIEWS))
+def rendered(request):
     scene = load_scene("paper")
     model = build_model(scene)
     sim = Simulation(scene, model)
-    sim.reset(_ik_down(UR3Kinematics(), np.array([0.0, -0.30, 0.42])))
+    q = OBSTACLE_VIEWS[request.param]
+    sim.reset(_ik_down(UR3Kinematics(), np.array([0.1, -0.30, 0.45])) if q is None else q)
     with RgbdRenderer.for_scene(model, scene) as renderer:
         frame = renderer.render(sim.data)
     seg = mujoco.Renderer(model, 480, 640)
@@ -173,3 +184,102 @@ def test_rendered_obstacles_are_over_approximated(rendered):
         true_min = np.nanmin(np.where(mask, frame.depth_m, np.nan))
         assert obs.z_min_m <= true_min + 1e-6
         assert obs.z_min_m > true_min - 0.01
+
+
+# --------------------------------------------------------------------------- scaled detection
+
+
+def warped_marker(marker_id, H, shape=(480, 640), supersample=4, cell=40):
+    """A 36h11 marker warped by the homography H (tag pixels → image pixels), antialiased.
+
+    Returns the grey-as-RGB frame and the true corners (4, 2) of the black square in the
+    image, in OpenCV's order (top-left, top-right, bottom-right, bottom-left of the tag).
+    """
+    tag = marker_image(marker_id, cell)
+    # pixel-centre coordinates: the black square's outer edges are at cell - 1/2 and 9 cell - 1/2
+    lo, hi = cell - 0.5, 9 * cell - 0.5
+    square = np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]])
+    S = np.diag([supersample, supersample, 1.0])
+    S[:2, 2] = (supersample - 1) / 2.0  # image pixel centre → supersampled pixel centre
+    big = cv2.warpPerspective(
+        tag, S @ H, (shape[1] * supersample, shape[0] * supersample), flags=cv2.INTER_LINEAR, borderValue=150
+    )
+    grey = cv2.resize(big, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+    corners = cv2.perspectiveTransform(square[None], H)[0]
+    color = np.repeat(grey[..., None], 3, axis=2)
+    depth = np.full(shape, 0.5, np.float32)
+    return Frame(color, depth, K, K, 1.0, 0.0, 0.0, 1), corners
+
+
+def random_homography(rng, side_px):
+    """Tag (10 cells of 40 px) → image: rotation, scale to ``side_px`` black-square side, tilt."""
+    s = side_px / 320.0
+    a = rng.uniform(0, 2 * np.pi)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    centre = np.array([[1, 0, -200], [0, 1, -200], [0, 0, 1.0]])
+    P = np.eye(3)
+    P[2, :2] = rng.uniform(-4e-4, 4e-4, 2) / s  # perspective tilt
+    T = np.array([[1, 0, rng.uniform(150, 490)], [0, 1, rng.uniform(130, 350)], [0, 0, 1.0]])
+    return T @ P @ np.diag([s, s, 1.0]) @ R @ centre
+
+
+@pytest.mark.parametrize("side_px", [26, 40, 64, 110])
+def test_scaled_detection_is_as_accurate_as_a_full_resolution_one(side_px):
+    # found at half resolution; corners refined at full resolution (large bits) or
+    # detected again at full resolution on a crop (small bits, or a quad too fine to
+    # decode at half resolution): the true corners are known
+    rng = np.random.default_rng(side_px)
+    for _ in range(6):
+        frame, truth = warped_marker(11, random_homography(rng, side_px))
+        full = detect_markers(frame, scale=1.0)
+        half = detect_markers(frame, scale=0.5)
+        assert [d.marker_id for d in half] == [d.marker_id for d in full]
+        if not full:
+            continue
+        (f,), (h,) = full, half
+        if side_px < 56:  # bits under 3.5 px at half resolution: the full-resolution detector
+            assert np.abs(h.corners - f.corners).max() < 1e-3
+            continue
+        err_full = np.abs(f.corners - truth).max()
+        err_half = np.abs(h.corners - truth).max()
+        assert err_half < err_full + 0.1, (err_half, err_full)
+        assert err_half < 0.45
+        assert np.linalg.norm(h.centre - _diagonal_centre(truth)) < 0.15
+        assert np.linalg.norm(h.centre - f.centre) < 0.15
+
+
+@pytest.mark.parametrize("side_px", [14, 18, 22])
+def test_markers_too_small_for_half_resolution_stay_tracked(side_px):
+    # found by the full-resolution detection of the first frame, then looked for at full
+    # resolution where they were while they move
+    rng = np.random.default_rng(side_px)
+    H = random_homography(rng, side_px)
+    perception = Perception(11, 12, (13,), PerceptionConfig(full_detection_every=1000))
+    for k in range(6):
+        shift = np.array([[1, 0, 2.5 * k], [0, 1, -1.5 * k], [0, 0, 1.0]])  # 3 px a frame
+        frame, _truth = warped_marker(11, shift @ H)
+        full = detect_markers(frame, scale=1.0)
+        result = perception(frame)
+        assert [d.marker_id for d in result.detections] == [d.marker_id for d in full]
+        if full:
+            assert np.abs(result.detections[0].corners - full[0].corners).max() < 1e-3
+    assert result.target.outcome is Outcome.OK
+    perception.reset()
+    assert perception(frame).target.outcome is Outcome.OK  # full resolution again
+
+
+def test_scaled_and_full_detection_agree_on_rendered_frames(rendered):
+    _scene, _model, frame, _seg = rendered
+    full = detect_markers(frame, scale=1.0)
+    half = detect_markers(frame, scale=0.5)
+    assert [d.marker_id for d in half] == [d.marker_id for d in full]
+    for a, b in zip(full, half, strict=True):
+        assert np.abs(a.corners - b.corners).max() < 0.3
+        assert a.fully_visible == b.fully_visible
+
+
+def test_detection_scale_is_validated():
+    with pytest.raises(ValueError):
+        PerceptionConfig(detection_scale=0.0)
+    with pytest.raises(ValueError):
+        PerceptionConfig(detection_scale=1.5)

@@ -28,6 +28,18 @@ def optical_pose(model, data):
     return R_mj @ np.diag([1.0, -1.0, -1.0]), data.cam_xpos[cam].copy()
 
 
+def segmentation(model, data):
+    """Geom id seen at each pixel of the camera (-1: none)."""
+    seg = mujoco.Renderer(model, 480, 640)
+    try:
+        seg.enable_segmentation_rendering()
+        seg.update_scene(data, camera=CAMERA_NAME)
+        ids = seg.render()
+    finally:
+        seg.close()
+    return np.where(ids[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, ids[..., 0], -1)
+
+
 def test_frame_shapes_and_intrinsics(setup):
     _scene, _model, sim, renderer = setup
     frame = renderer.render(sim.data)
@@ -46,13 +58,14 @@ def test_depth_matches_the_distance_to_the_table(setup):
     frame = renderer.render(sim.data)
     R, t = optical_pose(model, sim.data)
     k = frame.depth_intrinsics
+    seen = segmentation(model, sim.data)
+    table = model.geom("table").id
     checked = 0
-    for u, v in [(40, 440), (100, 300), (320, 240), (200, 60), (600, 20), (500, 300)]:
+    for u, v in [(40, 440), (100, 300), (320, 240), (200, 60), (600, 20), (500, 300), (150, 400), (450, 80)]:
         ray = R @ np.array([(u - k.ppx) / k.fx, (v - k.ppy) / k.fy, 1.0])
         z = (scene.table.top_z_m - t[2]) / ray[2]  # optical z-depth of the table at (u, v)
-        hit = t + z * ray
-        if np.linalg.norm(hit[:2] - np.array(scene.object.xy_m)) < 0.08:
-            continue
+        if seen[v, u] != table:
+            continue  # an object, obstacle or plate in front of the table
         assert frame.depth_m[v, u] == pytest.approx(z, abs=3e-3)
         checked += 1
     assert checked >= 4

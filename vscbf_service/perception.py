@@ -1,7 +1,10 @@
 """From an RGB-D :class:`Frame` to what the controller needs: y, ᶜz, y_O, r_O, ᶜz_O.
 
 Markers are AprilTag 36h11 (``cv2.aruco.DICT_APRILTAG_36h11``), found with OpenCV's
-``ArucoDetector`` and sub-pixel corner refinement.
+``ArucoDetector`` on the grey image downscaled by ``detection_scale`` (half
+resolution by default: a quarter of the pixels to threshold and trace) and then
+refined to sub-pixel accuracy on the full-resolution grey image, with the window
+OpenCV's own refinement would use there (:func:`detect_markers`).
 
 - **Feature point** (target, place): y is the marker's centre, the intersection of its
   diagonals (the projection of the square's centre, exact under perspective), and its
@@ -11,13 +14,16 @@ Markers are AprilTag 36h11 (``cv2.aruco.DICT_APRILTAG_36h11``), found with OpenC
   table is a plane, and a plane's *inverse* depth is affine in the pixel coordinates
   (1/z = a u + b v + c) whatever the intrinsics; :func:`fit_support_plane` finds it
   by RANSAC, and the obstacle's region is the connected set of pixels standing at
-  least ``height_margin_m`` in front of it that contains the marker. y_O and r_O are
+  least ``height_margin_m`` in front of it that contains the marker (flood-filled from
+  the marker's centre on a grid of stride ``segmentation_stride``). y_O and r_O are
   the centre and radius of the region's minimum enclosing circle, r_O enlarged by
   ``radius_margin_px`` (the sampling grid's spacing and a safety margin), so the disc
-  over-approximates the obstacle's visible pixels, side faces included. ᶜz_O is the
-  minimum valid depth over the region. Without a support plane (none visible) the
-  region falls back to the marker's plate: its circumscribed circle scaled by
-  ``marker_radius_scale`` plus the margin (:attr:`RegionSource.MARKER`).
+  over-approximates the obstacle's visible pixels, side faces included (the circle of
+  the region's outer contour: the same circle as that of all its pixels). ᶜz_O is the
+  minimum valid depth over the full-resolution pixels of the region's grid cells.
+  Without a support plane (none visible) the region falls back to the marker's plate:
+  its circumscribed circle scaled by ``marker_radius_scale`` plus the margin
+  (:attr:`RegionSource.MARKER`).
 - **Outcomes** are values, never exceptions: :class:`Outcome` says per marker whether
   it was seen (``OK``), seen touching the image border (``PARTLY_VISIBLE``, the
   observation is given but its extent may be cut), seen without usable depth
@@ -64,6 +70,12 @@ class RegionSource(Enum):
 class PerceptionConfig:
     """Tuning of perception (pixel sizes [px], depths [m])."""
 
+    #: markers are detected on the grey image scaled by this (1.0: full resolution), their
+    #: corners then refined on the full-resolution image
+    detection_scale: float = 0.5
+    #: :class:`Perception` detects at full resolution every this many frames (0: never),
+    #: to find markers too small for the scaled detection; in between it tracks them
+    full_detection_every: int = 15
     #: a marker corner closer than this to the image border makes it PARTLY_VISIBLE [px].
     #: A marker actually cut by the border is not detected at all (OpenCV rejects
     #: candidates within 3 px of it), so it is LOST; one that hugs the border is flagged.
@@ -86,6 +98,12 @@ class PerceptionConfig:
     #: RANSAC inlier tolerance [m] and the inlier share a plane needs
     plane_tolerance_m: float = 0.004
     plane_min_inlier_fraction: float = 0.25
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.detection_scale <= 1.0):
+            raise ValueError(f"detection_scale must be in (0, 1], got {self.detection_scale}")
+        if self.segmentation_stride < 1 or self.plane_stride < 1 or self.plane_iterations < 1:
+            raise ValueError("segmentation_stride, plane_stride and plane_iterations must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -183,13 +201,65 @@ class PerceptionResult:
 # --------------------------------------------------------------------------- detection
 
 
-@lru_cache(maxsize=1)
-def _detector() -> Any:
+#: OpenCV drops candidates with a corner closer than this to the border [px]
+_MIN_DISTANCE_TO_BORDER_PX = 3
+#: bits across a 36h11 marker's black square (6 data bits and a one-bit border a side)
+_MARKER_MODULES = 8
+#: the first refinement window after a scaled detection, in modules (< 1: no inner bit)
+_COARSE_WINDOW = 0.6
+#: a marker (or a candidate the scaled detection rejected) whose bits are smaller than
+#: this at the detection scale [px] is detected again at full resolution, in a crop:
+#: the refinement from the scaled corners is only as good for larger bits
+_EXACT_MODULE_PX = 3.5
+#: around such a candidate: half the largest adaptive-threshold window, the refinement
+#: window and OpenCV's border distance fit in this margin [px]
+_CROP_MARGIN_PX = 20
+
+
+@lru_cache(maxsize=4)
+def _detector(refine: bool = True, min_distance_to_border: int = _MIN_DISTANCE_TO_BORDER_PX) -> Any:
     params = cv2.aruco.DetectorParameters()
-    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    if refine:
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     params.cornerRefinementWinSize = 4
+    params.minDistanceToBorder = min_distance_to_border
     dictionary = cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARY)
     return cv2.aruco.ArucoDetector(dictionary, params)
+
+
+def _module_px(quad: np.ndarray) -> float:
+    """One bit of the marker [px]: the quad's mean side over the bits across its square."""
+    return float(np.linalg.norm(quad - np.roll(quad, -1, axis=0), axis=1).sum()) / (4 * _MARKER_MODULES)
+
+
+def _refine_corners(gray: np.ndarray, quads: list[np.ndarray], coarse_scale: float) -> list[np.ndarray]:
+    """Sub-pixel corners (``cv2.cornerSubPix``) on ``gray``, from corners found at ``coarse_scale``.
+
+    The final window is OpenCV's for a full-resolution detection,
+    ``min(cornerRefinementWinSize, max(1, round(relativeCornerRefinmentWinSize x module)))``:
+    small markers get small windows that see no inner bit corner. Such a window may
+    not reach the corner from a coarse corner a pixel or two off along an edge, so a
+    first pass uses a window of up to ``coarse_window`` x the module (still short of
+    the inner bits one module away) or the coarse pixel's reach, whichever is larger.
+    """
+    params = _detector().getDetectorParameters()
+    criteria = (
+        cv2.TERM_CRITERIA_MAX_ITER | cv2.TERM_CRITERIA_EPS,
+        params.cornerRefinementMaxIterations,
+        params.cornerRefinementMinAccuracy,
+    )
+    out = []
+    for quad in quads:
+        pts = np.ascontiguousarray(quad, dtype=np.float32).reshape(4, 1, 2)
+        module = _module_px(quad)
+        win = max(1, round(params.relativeCornerRefinmentWinSize * module))
+        win = int(min(params.cornerRefinementWinSize, win))
+        coarse = max(win, min(round(_COARSE_WINDOW * module), math.ceil(2.0 / coarse_scale)))
+        if coarse > win:
+            cv2.cornerSubPix(gray, pts, (coarse, coarse), (-1, -1), criteria)
+        cv2.cornerSubPix(gray, pts, (win, win), (-1, -1), criteria)
+        out.append(pts.reshape(4, 2).astype(float))
+    return out
 
 
 def _diagonal_centre(c: np.ndarray) -> np.ndarray:
@@ -203,24 +273,100 @@ def _diagonal_centre(c: np.ndarray) -> np.ndarray:
     return np.asarray(p + t * r)
 
 
-def detect_markers(frame: Frame, border_px: float = PerceptionConfig.border_px) -> list[MarkerDetection]:
-    """All 36h11 markers in the frame's colour image, by increasing id."""
+def detect_markers(
+    frame: Frame,
+    border_px: float = PerceptionConfig.border_px,
+    scale: float = PerceptionConfig.detection_scale,
+    hints: Sequence[MarkerDetection] = (),
+) -> list[MarkerDetection]:
+    """All 36h11 markers in the frame's colour image, by increasing id.
+
+    With ``scale`` < 1 the markers are found on the grey image resized by ``scale``
+    (``INTER_AREA``), with OpenCV's sub-pixel refinement there; their corners are
+    mapped to full resolution (pixel centres: u = (u_s + 1/2)/scale − 1/2) and refined
+    again on the full-resolution grey image (:func:`_refine_corners`). Markers whose
+    bits are small at that scale (under ``_EXACT_MODULE_PX`` px), and candidate quads
+    the scaled detection rejected (could not decode) with such bits, are detected again
+    by the full-resolution detector on a crop around them: their corners are those of
+    a full-resolution detection. So are the places of ``hints`` (the markers seen in
+    the previous frame) where the scaled detection did not find the same marker:
+    a marker too small to be found at that scale at all stays tracked once seen.
+    Candidates closer than 3 px to the border are dropped, as a full-resolution
+    detection drops them.
+    """
     gray = cv2.cvtColor(np.asarray(frame.color), cv2.COLOR_RGB2GRAY)
-    corners, ids, _ = _detector().detectMarkers(gray)
-    if ids is None:
-        return []
     h, w = gray.shape
+    found = _detect_full(gray) if scale >= 1.0 else _detect_scaled(gray, scale, hints)
     out = []
-    for quad, marker_id in zip(corners, ids.reshape(-1), strict=True):
-        c = quad.reshape(4, 2).astype(float)
+    for marker_id, c in found:
         inside = (
             (c[:, 0] >= border_px)
             & (c[:, 0] <= w - 1 - border_px)
             & (c[:, 1] >= border_px)
             & (c[:, 1] <= h - 1 - border_px)
         )
-        out.append(MarkerDetection(int(marker_id), c, _diagonal_centre(c), bool(inside.all())))
-    return sorted(out, key=lambda d: d.marker_id)
+        out.append(MarkerDetection(marker_id, c, _diagonal_centre(c), bool(inside.all())))
+    return sorted(out, key=lambda d: (d.marker_id, d.centre[1], d.centre[0]))
+
+
+def _detect_full(gray: np.ndarray, offset: tuple[int, int] = (0, 0)) -> list[tuple[int, np.ndarray]]:
+    """(id, corners (4, 2) [px]) of the markers OpenCV finds in ``gray`` (at ``offset`` in the image)."""
+    corners, ids, _ = _detector().detectMarkers(gray)
+    if ids is None:
+        return []
+    quads = (c.reshape(4, 2).astype(float) + offset for c in corners)
+    return [(int(i), q) for q, i in zip(quads, ids.reshape(-1), strict=True)]
+
+
+def _detect_scaled(
+    gray: np.ndarray, scale: float, hints: Sequence[MarkerDetection]
+) -> list[tuple[int, np.ndarray]]:
+    """The scaled detection of :func:`detect_markers` (``scale`` < 1)."""
+    h, w = gray.shape
+    size = (max(round(w * scale), 1), max(round(h * scale), 1))
+    small = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+    corners, ids, rejected = _detector(True, 1).detectMarkers(small)
+    factor = np.array([w / size[0], h / size[1]])
+    m = _MIN_DISTANCE_TO_BORDER_PX
+
+    def full(c: np.ndarray) -> np.ndarray:
+        return np.asarray((c.reshape(4, 2) + 0.5) * factor - 0.5, dtype=float)
+
+    def near_border(quad: np.ndarray) -> bool:
+        return bool((quad < m).any() or (quad[:, 0] > w - 1 - m).any() or (quad[:, 1] > h - 1 - m).any())
+
+    def fine_bits(quad: np.ndarray) -> bool:
+        return _module_px(quad) / factor.max() < _EXACT_MODULE_PX
+
+    accepted = [] if ids is None else list(zip(ids.reshape(-1).tolist(), map(full, corners), strict=True))
+    accepted = [(i, quad) for i, quad in accepted if not near_border(quad)]
+    large = [(i, quad) for i, quad in accepted if not fine_bits(quad)]
+    refined = _refine_corners(gray, [quad for _, quad in large], scale)
+    found = [(i, quad) for (i, _), quad in zip(large, refined, strict=True)]
+    # markers with fine bits (and candidates too fine to decode at this scale): the
+    # full-resolution detector on a crop around each
+    fine = [(i, quad, 0.0) for i, quad in accepted if fine_bits(quad)]
+    fine += [(-1, quad, 0.0) for quad in map(full, rejected) if fine_bits(quad) and not near_border(quad)]
+    # where a marker was: it may have moved by up to half its size since
+    fine += [(d.marker_id, d.corners, 0.5 * _module_px(d.corners) * _MARKER_MODULES) for d in hints]
+    for marker_id, quad, slack in fine:
+        lo, hi = quad.min(axis=0) - slack, quad.max(axis=0) + slack
+
+        def within(q: np.ndarray, lo: np.ndarray = lo, hi: np.ndarray = hi) -> bool:
+            centre = q.mean(axis=0)
+            return bool(((centre >= lo) & (centre <= hi)).all())
+
+        if any(within(q) and (marker_id < 0 or i == marker_id) for i, q in found):
+            continue  # (that) marker already found there
+        u0, v0 = (max(math.floor(x) - _CROP_MARGIN_PX, 0) for x in lo)
+        u1 = min(math.ceil(hi[0]) + _CROP_MARGIN_PX + 1, w)
+        v1 = min(math.ceil(hi[1]) + _CROP_MARGIN_PX + 1, h)
+        crop = _detect_full(gray[v0:v1, u0:u1], (u0, v0))
+        crop = [(i, q) for i, q in crop if within(q) and not near_border(q)]
+        found += crop
+        if marker_id >= 0 and not any(i == marker_id for i, _ in crop):
+            found += [(marker_id, _refine_corners(gray, [quad], scale)[0])]
+    return found
 
 
 # --------------------------------------------------------------------------- feature points
@@ -261,70 +407,132 @@ def feature_point(
     valid = patch[np.isfinite(patch) & (patch > 0)]
     if valid.size < max(1, min_valid_fraction * n):
         return Outcome.MISSING_DEPTH
-    return PointObservation(
-        detection.marker_id, detection.centre.copy(), float(np.median(valid)), int(valid.size)
-    )
+    return PointObservation(detection.marker_id, detection.centre.copy(), _median(valid), int(valid.size))
+
+
+def _median(values: np.ndarray) -> float:
+    """``np.median`` of a non-empty 1-D array, by one partial sort."""
+    n = values.size
+    k = n // 2
+    if n % 2:
+        return float(np.partition(values, k)[k])
+    part = np.partition(values, (k - 1, k))
+    return 0.5 * (float(part[k - 1]) + float(part[k]))
 
 
 # --------------------------------------------------------------------------- obstacles
 
 
+@lru_cache(maxsize=8)
+def _ransac_draws(iterations: int) -> np.ndarray:
+    """Fixed uniform draws in [0, 1), (iterations, 3): a deterministic RANSAC, no generator per frame."""
+    draws = np.random.default_rng(0).random((iterations, 3))
+    draws.flags.writeable = False
+    return draws
+
+
 def fit_support_plane(frame: Frame, config: PerceptionConfig | None = None) -> InverseDepthPlane | None:
     """Find the dominant plane (the table) in inverse depth, by RANSAC on a pixel grid, or None.
 
-    Deterministic (fixed seed). None when no plane holds ``plane_min_inlier_fraction``
-    of the valid grid pixels.
+    Deterministic (fixed draws). None when no plane holds ``plane_min_inlier_fraction``
+    of the valid grid pixels. A grid pixel of depth z is an inlier of the plane w (the
+    plane's inverse depth there) when |1/w − z| < tol, that is when
+    w (z − tol) < 1 < w (z + tol) (which implies w > 0): two matrix products score all
+    hypotheses at once, without a division.
     """
     cfg = config or PerceptionConfig()
     s = cfg.plane_stride
-    depth = np.asarray(frame.depth_m)[s // 2 :: s, s // 2 :: s]
-    vv, uu = np.nonzero(np.isfinite(depth))
-    if vv.size < 16:
+    grid = np.asarray(frame.depth_m)[s // 2 :: s, s // 2 :: s]
+    vv, uu = np.nonzero(np.isfinite(grid))
+    n = vv.size
+    if n < 16:
         return None
-    z = depth[vv, uu].astype(float)
-    u = uu * s + s // 2
-    v = vv * s + s // 2
-    A = np.stack([u, v, np.ones_like(u)], axis=1).astype(float)
+    z = grid[vv, uu].astype(float)
+    # pixel coordinates scaled to [0, 1) for the conditioning of the normal equations
+    su, sv = 1.0 / frame.width, 1.0 / frame.height
+    A = np.empty((n, 3))
+    A[:, 0] = (uu * s + s // 2) * su
+    A[:, 1] = (vv * s + s // 2) * sv
+    A[:, 2] = 1.0
     w = 1.0 / z
-    rng = np.random.default_rng(0)
-    picks = rng.integers(0, z.size, size=(cfg.plane_iterations, 3))
+    A_near = A * (z - cfg.plane_tolerance_m)[:, None]
+    A_far = A * (z + cfg.plane_tolerance_m)[:, None]
+    picks = (_ransac_draws(cfg.plane_iterations) * n).astype(np.intp)  # (k, 3)
     M = A[picks]  # (k, 3, 3)
-    ok = np.abs(np.linalg.det(M)) > 1e-9
+    ok = np.abs(np.linalg.det(M)) > 1e-12  # three distinct, non-collinear grid pixels
     if not ok.any():
         return None
-    coeffs = np.linalg.solve(M[ok], w[picks[ok]][..., None])[..., 0]  # (k, 3)
-    inliers = _plane_inliers(A, z, coeffs.T, cfg.plane_tolerance_m)  # (n, k)
-    best = int(np.argmax(inliers.sum(axis=0)))
-    mask = inliers[:, best]
-    # refit on the inliers, then take the inliers of the refined plane
-    sol = np.linalg.lstsq(A[mask], w[mask], rcond=None)[0]
-    mask = _plane_inliers(A, z, sol[:, None], cfg.plane_tolerance_m)[:, 0]
-    fraction = float(mask.mean())
+    coeffs = np.linalg.solve(M[ok], w[picks[ok]][..., None])[..., 0].T  # (3, k)
+    inliers = (A_near @ coeffs < 1.0) & (A_far @ coeffs > 1.0)  # (n, k)
+    mask = inliers[:, int(np.argmax(np.count_nonzero(inliers, axis=0)))]
+    # refit on the inliers (least squares in inverse depth), then take the refined plane's inliers
+    sel = A[mask]
+    sol = np.linalg.solve(sel.T @ sel, sel.T @ w[mask])
+    fraction = np.count_nonzero((A_near @ sol < 1.0) & (A_far @ sol > 1.0)) / n
     if fraction < cfg.plane_min_inlier_fraction:
         return None
-    return InverseDepthPlane(float(sol[0]), float(sol[1]), float(sol[2]), fraction)
-
-
-def _plane_inliers(A: np.ndarray, z: np.ndarray, coeffs: np.ndarray, tol_m: float) -> np.ndarray:
-    w_model = A @ coeffs
-    with np.errstate(divide="ignore", invalid="ignore"):
-        residual = np.abs(1.0 / w_model - z[:, None])
-    return np.asarray((w_model > 1e-6) & (residual < tol_m))
+    return InverseDepthPlane(float(sol[0] * su), float(sol[1] * sv), float(sol[2]), float(fraction))
 
 
 def foreground_mask(
     frame: Frame, plane: InverseDepthPlane, config: PerceptionConfig | None = None
 ) -> np.ndarray:
-    """Grid mask (stride ``segmentation_stride``) of pixels in front of the plane by the margin."""
+    """Grid mask (stride ``segmentation_stride``) of pixels in front of the plane by the margin.
+
+    Grid cell (i, j) is pixel (u, v) = (j s, i s). With w the plane's inverse depth,
+    z < 1/w − m ⇔ (z + m) w < 1 where w > 0; NaN depths compare False. w is affine,
+    so it is positive over the whole image when it is at the four corners.
+    """
     cfg = config or PerceptionConfig()
     s = cfg.segmentation_stride
     depth = np.asarray(frame.depth_m)[::s, ::s]
-    v = (np.arange(depth.shape[0]) * s)[:, None].astype(np.float32)
-    u = (np.arange(depth.shape[1]) * s)[None, :].astype(np.float32)
-    w = np.float32(plane.a) * u + np.float32(plane.b) * v + np.float32(plane.c)
+    gh, gw = depth.shape
+    a, b, c = np.float32(plane.a), np.float32(plane.b), np.float32(plane.c)
+    w = (a * (np.arange(gw, dtype=np.float32) * s))[None, :] + (
+        b * (np.arange(gh, dtype=np.float32) * s) + c
+    )[:, None]
+    t = depth + np.float32(cfg.height_margin_m)
+    t *= w
     with np.errstate(invalid="ignore"):
-        # z < z_plane − m  ⇔  z·w < 1 − m·w (w > 0); NaN depths compare False
-        return np.asarray((w > 0) & (depth * w < 1.0 - np.float32(cfg.height_margin_m) * w))
+        mask = t < 1.0
+    corners_w = plane.c + plane.a * np.array([0, (gw - 1) * s]) + plane.b * np.array([[0], [(gh - 1) * s]])
+    if not (corners_w > 0).all():
+        mask &= w > 0
+    return mask
+
+
+class _GridRegion(NamedTuple):
+    """A connected foreground region on the segmentation grid.
+
+    ``padded`` is the region's bounding box with one empty cell around it (uint8, 1 in
+    the region), whose cell (1, 1) is grid cell (``row0``, ``col0``); ``n_cells`` its size.
+    """
+
+    padded: np.ndarray
+    row0: int
+    col0: int
+    n_cells: int
+
+    @property
+    def cells(self) -> np.ndarray:
+        """Boolean mask of the region over its bounding box."""
+        return self.padded[1:-1, 1:-1].view(bool)
+
+
+def _region_at(foreground: np.ndarray, row: int, col: int) -> _GridRegion | None:
+    """The 8-connected foreground region that contains grid cell (row, col), or None."""
+    if not foreground[row, col]:
+        return None
+    gh, gw = foreground.shape
+    fill = np.zeros((gh + 2, gw + 2), np.uint8)
+    image = np.ascontiguousarray(foreground).view(np.uint8)
+    flags = 8 | cv2.FLOODFILL_MASK_ONLY | (1 << 8)
+    n, _, _, (x, y, w, h) = cv2.floodFill(image, fill, (col, row), 0, 0, 0, flags)
+    # fill's cell (1 + i, 1 + j) is grid cell (i, j); floodFill sets fill's own border to 1
+    padded = fill[y : y + h + 2, x : x + w + 2].copy()
+    padded[[0, -1], :] = 0
+    padded[:, [0, -1]] = 0
+    return _GridRegion(padded, y, x, int(n))
 
 
 def obstacle_observation(
@@ -332,52 +540,48 @@ def obstacle_observation(
     detection: MarkerDetection,
     *,
     plane: InverseDepthPlane | None = None,
-    labels: np.ndarray | None = None,
+    foreground: np.ndarray | None = None,
     config: PerceptionConfig | None = None,
 ) -> ObstacleObservation | Outcome:
     """y_O, r_O and ᶜz_O of the obstacle that carries ``detection``, or MISSING_DEPTH.
 
     ``plane`` is the support plane (fitted here if None; pass the frame's once for many
-    obstacles), ``labels`` the connected components of :func:`foreground_mask` (computed
-    here if None).
+    obstacles), ``foreground`` the frame's :func:`foreground_mask` (computed here if
+    None and there is a plane). The region is the one at the grid cell of the marker's
+    centre; when that cell is not foreground (or there is no plane) it is the marker's
+    plate, scaled.
     """
     cfg = config or PerceptionConfig()
     if plane is None:
         plane = fit_support_plane(frame, cfg)
-    if plane is not None and labels is None:
-        labels = foreground_labels(frame, plane, cfg)
     s = cfg.segmentation_stride
     plate = detection.centre + PLATE_TO_TAG * (detection.corners - detection.centre)
-    region: np.ndarray | None = None
-    if labels is not None:
-        gu = round(detection.centre[0] / s)
-        gv = round(detection.centre[1] / s)
-        gv, gu = min(max(gv, 0), labels.shape[0] - 1), min(max(gu, 0), labels.shape[1] - 1)
-        label = int(labels[gv, gu])
-        if label > 0:
-            region = labels == label
+    if foreground is None and plane is not None:
+        foreground = foreground_mask(frame, plane, cfg)
+    region: _GridRegion | None = None
+    if foreground is not None:
+        col = min(max(round(detection.centre[0] / s), 0), foreground.shape[1] - 1)
+        row = min(max(round(detection.centre[1] / s), 0), foreground.shape[0] - 1)
+        region = _region_at(foreground, row, col)
     h, w = frame.height, frame.width
     depth = np.asarray(frame.depth_m)
     if region is not None:
-        gv_idx, gu_idx = np.nonzero(region)
-        pts = np.concatenate(
-            [
-                np.stack([gu_idx * s, gv_idx * s], axis=1).astype(np.float32),
-                plate.astype(np.float32),
-            ]
-        )
+        rows, cols = region.cells.shape
+        r0, c0 = region.row0, region.col0
+        # the minimum enclosing circle of the cells is that of the cells on the outer contour
+        contours, _ = cv2.findContours(region.padded, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        offset = np.array([c0 - 1, r0 - 1])
+        cells = np.concatenate([cnt.reshape(-1, 2) for cnt in contours]) + offset
+        pts = np.concatenate([(cells * s).astype(np.float32), plate.astype(np.float32)])
         (cu, cv), radius = cv2.minEnclosingCircle(pts)
         radius += cfg.radius_margin_px + s * math.sqrt(2.0)
-        touches = bool(
-            gv_idx.min() == 0 or gu_idx.min() == 0 or gv_idx.max() * s >= h - s or gu_idx.max() * s >= w - s
-        )
+        touches = bool(r0 == 0 or c0 == 0 or (r0 + rows - 1) * s >= h - s or (c0 + cols - 1) * s >= w - s)
         source = RegionSource.DEPTH
-        n_px = int(gv_idx.size * s * s)
-        # the minimum over the full-resolution pixels of the region's bounding box, masked
-        v0, v1 = gv_idx.min() * s, min((gv_idx.max() + 1) * s, h)
-        u0, u1 = gu_idx.min() * s, min((gu_idx.max() + 1) * s, w)
-        sub_region = region[gv_idx.min() : gv_idx.max() + 1, gu_idx.min() : gu_idx.max() + 1]
-        full = np.repeat(np.repeat(sub_region, s, axis=0), s, axis=1)[: v1 - v0, : u1 - u0]
+        n_px = region.n_cells * s * s
+        # the minimum over the full-resolution pixels of the region's cells (s x s pixels each)
+        v0, v1 = r0 * s, min((r0 + rows) * s, h)
+        u0, u1 = c0 * s, min((c0 + cols) * s, w)
+        full = np.repeat(np.repeat(region.cells, s, axis=0), s, axis=1)[: v1 - v0, : u1 - u0]
         sub = depth[v0:v1, u0:u1][full]
     else:
         cu, cv = (float(x) for x in detection.centre)
@@ -385,20 +589,20 @@ def obstacle_observation(
         r = math.ceil(radius)
         v0, v1 = max(int(cv) - r, 0), min(int(cv) + r + 1, h)
         u0, u1 = max(int(cu) - r, 0), min(int(cu) + r + 1, w)
-        vv, uu = np.mgrid[v0:v1, u0:u1]
+        vv, uu = np.ogrid[v0:v1, u0:u1]
         disc = (uu - cu) ** 2 + (vv - cv) ** 2 <= radius**2
         sub = depth[v0:v1, u0:u1][disc]
         touches = bool(cu - radius < 0 or cv - radius < 0 or cu + radius > w - 1 or cv + radius > h - 1)
         source = RegionSource.MARKER
-        n_px = int(disc.sum())
-    valid = sub[np.isfinite(sub)]
-    if valid.size == 0:
+        n_px = int(np.count_nonzero(disc))
+    z_min = float(np.fmin.reduce(sub)) if sub.size else math.nan  # NaN only when no depth is valid
+    if not math.isfinite(z_min):
         return Outcome.MISSING_DEPTH
     return ObstacleObservation(
         detection.marker_id,
         np.array([cu, cv], dtype=float),
         float(radius),
-        float(valid.min()),
+        z_min,
         detection.centre.copy(),
         source,
         touches or not detection.fully_visible,
@@ -410,7 +614,7 @@ def foreground_labels(
     frame: Frame, plane: InverseDepthPlane, config: PerceptionConfig | None = None
 ) -> np.ndarray:
     """Label the connected components (8-connected, 0 = background) of :func:`foreground_mask`."""
-    mask = foreground_mask(frame, plane, config).astype(np.uint8)
+    mask = foreground_mask(frame, plane, config).view(np.uint8)
     _, labels = cv2.connectedComponents(mask, connectivity=8)
     return np.asarray(labels)
 
@@ -419,7 +623,15 @@ def foreground_labels(
 
 
 class Perception:
-    """Per-frame perception for configured marker ids (target, place, obstacles)."""
+    """Per-frame perception for configured marker ids (target, place, obstacles).
+
+    Markers are detected at ``config.detection_scale``, and at full resolution every
+    ``config.full_detection_every`` frames (the first included); in between, the
+    markers of the previous frame are looked for at full resolution where the scaled
+    detection misses them (:func:`detect_markers`' ``hints``), so a marker too small
+    for the scaled detection stays tracked once seen. Call :meth:`reset` between
+    unrelated frame sequences.
+    """
 
     def __init__(
         self,
@@ -438,25 +650,31 @@ class Perception:
         self.place_id = place_id
         self.obstacle_ids = tuple(obstacle_ids)
         self.config = config or PerceptionConfig()
+        self._frames = 0
+        self._hints: list[MarkerDetection] = []
 
     def __call__(self, frame: Frame) -> PerceptionResult:
         """Detect, measure and classify every configured marker in ``frame``."""
         cfg = self.config
-        detections = detect_markers(frame, cfg.border_px)
+        every = cfg.full_detection_every
+        scale = 1.0 if every > 0 and self._frames % every == 0 else cfg.detection_scale
+        self._frames += 1
+        detections = detect_markers(frame, cfg.border_px, scale, self._hints)
+        self._hints = detections
         by_id = {d.marker_id: d for d in detections}
         plane: InverseDepthPlane | None = None
-        labels: np.ndarray | None = None
+        foreground: np.ndarray | None = None
         if any(i in by_id for i in self.obstacle_ids):
             plane = fit_support_plane(frame, cfg)
             if plane is not None:
-                labels = foreground_labels(frame, plane, cfg)
+                foreground = foreground_mask(frame, plane, cfg)
         obstacles = []
         for marker_id in self.obstacle_ids:
             det = by_id.get(marker_id)
             if det is None:
                 obstacles.append(ObstacleResult(marker_id, Outcome.LOST))
                 continue
-            obs = obstacle_observation(frame, det, plane=plane, labels=labels, config=cfg)
+            obs = obstacle_observation(frame, det, plane=plane, foreground=foreground, config=cfg)
             if isinstance(obs, Outcome):
                 obstacles.append(ObstacleResult(marker_id, obs, det))
             else:
@@ -471,6 +689,11 @@ class Perception:
             tuple(detections),
             plane,
         )
+
+    def reset(self) -> None:
+        """Forget the previous frames: the next frame is detected at full resolution."""
+        self._frames = 0
+        self._hints = []
 
     def _point(self, frame: Frame, by_id: dict[int, MarkerDetection], marker_id: int) -> PointResult:
         det = by_id.get(marker_id)
