@@ -46,4 +46,8 @@ if [ ! -x .venv/bin/python ]; then
   .venv/bin/python -m pip install -q --upgrade pip
 fi
 .venv/bin/python -m pip install -q --disable-pip-version-check -e ".${extras}"
+if [ -n "$extras" ]; then
+  # The camera tests check recordings against librealsense itself (two pinned versions).
+  bash deploy/setup-realsense-test-envs.sh
+fi
 echo "setup.sh: ready ($(.venv/bin/python --version), extras '${extras:-none}')"
