@@ -8,7 +8,8 @@ rendering is the cost of a simulated frame.
 Depth: MuJoCo's offscreen buffer uses reversed Z (``mjDEPTH_ZEROFAR``); a buffer value
 ``b`` becomes the metric z-depth along the optical axis as
 ``z = d / (b + c)`` with ``c = (f + n)/(2(f − n)) − 1/2``, ``d = f n/(f − n)`` (n, f the
-near and far clip planes), the conversion of :class:`mujoco.Renderer`. Pixels that hit
+near and far clip planes), the conversion of :class:`mujoco.Renderer` (in float32: b and
+c are positive, so nothing cancels). Pixels that hit
 nothing (at the far plane) or lie outside the camera's depth range are NaN.
 
 Intrinsics: ``fy = (h/2)/tan(fovy/2)``, ``fx = fy`` (square pixels), principal point
@@ -96,6 +97,7 @@ class RgbdRenderer:
         d = -(2.0 * far * near) / (far - near)
         self._c = -0.5 * c - 0.5
         self._d = -0.5 * d
+        self._c32, self._d32 = np.float32(self._c), np.float32(self._d)
         self._rgb = np.empty((height, width, 3), dtype=np.uint8)
         self._depth = np.empty((height, width), dtype=np.float32)
         self._frame_number = 0
@@ -136,11 +138,14 @@ class RgbdRenderer:
         )
 
     def _metric_depth(self, buffer: np.ndarray) -> np.ndarray:
-        # float64 for the hyperbolic conversion, as mujoco.Renderer does (precision near far)
-        z = (self._d / (buffer.astype(np.float64) + self._c)).astype(np.float32)
+        # z = d / (b + c) with b, c > 0 (c = n/(f − n)): no cancellation, so float32 keeps
+        # the relative precision of the float32 buffer; three passes, no float64 copy
+        z = np.add(buffer, self._c32, dtype=np.float32)
+        np.divide(self._d32, z, out=z)
         near, far = self.depth_range_m
         far = min(far, 0.999 * self._clip_far_m)
-        z[~((z >= near) & (z <= far))] = np.nan
+        with np.errstate(invalid="ignore"):
+            z[(z < near) | (z > far)] = np.nan
         return z
 
     def close(self) -> None:
