@@ -14,7 +14,8 @@ a :class:`CameraError` is raised; a successful frame resets the count.
 ``playback_file`` plays a recording through the same code path (pyrealsense2's own
 player; no camera needed), which is how this driver is tested without hardware.
 ``rs_module`` injects the pyrealsense2 module (or a compatible one, such as
-:mod:`drivers.camera.rsbag`).
+:mod:`drivers.camera.rsbag`), ``context`` a ``rs.context`` (e.g. one holding a
+``rs.software_device``, how the live path is tested without hardware).
 """
 
 from __future__ import annotations
@@ -97,6 +98,7 @@ class RealSenseSource(CameraSource):
         max_recoveries: int = 5,
         recovery_wait_s: float = 1.0,
         rs_module: Any = None,
+        context: Any = None,
     ):
         super().__init__()
         if fps not in D435I_FPS:
@@ -113,20 +115,23 @@ class RealSenseSource(CameraSource):
         self.max_recoveries = max_recoveries
         self.recovery_wait_s = recovery_wait_s
         self._rs: Any = rs_module
+        self._context: Any = context
         self._pipe: Any = None
         self._align: Any = None
         self.depth_scale_m = 0.001
         self.color_intrinsics: Intrinsics | None = None
+        #: restarts in a row since the last good frame, and over the source's life
         self.recoveries = 0
+        self.restarts_total = 0
 
     def _open(self) -> None:
         if self._rs is None:
             self._rs = import_pyrealsense2()
-        if self.playback_file is None:
+        if self.playback_file is None and self._context is None:  # a given context may hold software devices
             devices = list(self._rs.context().query_devices())
             if not devices:
                 raise CameraError("realsense: no RealSense device connected (USB 3 cable? udev rules?)")
-        elif not self.playback_file.exists():
+        elif self.playback_file is not None and not self.playback_file.exists():
             raise CameraError(f"{self.playback_file}: no such recording")
 
     def _config(self) -> Any:
@@ -145,7 +150,7 @@ class RealSenseSource(CameraSource):
 
     def _start(self) -> None:
         rs = self._rs
-        pipe = rs.pipeline()
+        pipe = rs.pipeline(self._context) if self._context is not None else rs.pipeline()
         try:
             profile = pipe.start(self._config())
             if self.playback_file is not None:
@@ -170,6 +175,7 @@ class RealSenseSource(CameraSource):
                 "is the camera connected?"
             ) from error
         self.recoveries += 1
+        self.restarts_total += 1
         log.warning(
             "realsense: %s; restarting the pipeline (%d/%d)", error, self.recoveries, self.max_recoveries
         )
