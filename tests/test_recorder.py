@@ -161,3 +161,22 @@ def test_cli_errors_are_clear(tmp_path, capsys):
     assert "missing.bag: no such file" in capsys.readouterr().err
     assert main(["record", "--source", "sim", "--out", str(tmp_path / "x.mp4")]) == 1
     assert ".bag" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("version", "suffix"), [("2.57", ".bag"), ("2.59", ".db3")])
+def test_cli_replays_and_rerecords_librealsense_files(tmp_path, capsys, version, suffix):
+    from fixtures.realsense_envs import make_recording
+
+    from drivers.camera.cli import main
+
+    path = tmp_path / f"lrs{suffix}"
+    expected = make_recording(version, path, "--frames", "3")
+    assert main(["replay", str(path)]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert [int(line.split()[1]) for line in lines[:-1]] == list(expected["frame_number"])
+    assert all("markers []" in line and "depth " in line for line in lines[:-1])
+    out = tmp_path / "again.bag"
+    assert main(["record", "--source", str(path), "--out", str(out)]) == 0
+    played = play_with_pyrealsense2(out, "2.57")
+    np.testing.assert_array_equal(played["color"], expected["color"])
+    assert [int(n) for n, _ in played["frame_number"]] == list(expected["frame_number"])
