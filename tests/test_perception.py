@@ -266,6 +266,10 @@ def test_markers_too_small_for_half_resolution_stay_tracked(side_px):
     assert result.target.outcome is Outcome.OK
     perception.reset()
     assert perception(frame).target.outcome is Outcome.OK  # full resolution again
+    # gone from the view: no marker is reported where it was
+    empty = synthetic({})
+    assert perception(empty).detections == ()
+    assert perception(empty).target.outcome is Outcome.LOST
 
 
 def test_scaled_and_full_detection_agree_on_rendered_frames(rendered):

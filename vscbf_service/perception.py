@@ -211,25 +211,35 @@ _COARSE_WINDOW = 0.6
 #: this at the detection scale [px] is detected again at full resolution, in a crop:
 #: the refinement from the scaled corners is only as good for larger bits
 _EXACT_MODULE_PX = 3.5
+#: bits below this at full resolution [px] are not decoded there either
+_MIN_DECODABLE_MODULE_PX = 2.0
 #: around such a candidate: half the largest adaptive-threshold window, the refinement
 #: window and OpenCV's border distance fit in this margin [px]
 _CROP_MARGIN_PX = 20
 
 
 @lru_cache(maxsize=4)
-def _detector(refine: bool = True, min_distance_to_border: int = _MIN_DISTANCE_TO_BORDER_PX) -> Any:
+def _detector(scaled: bool = False) -> Any:
+    """OpenCV's detector, for full-resolution images or (``scaled``) for the scaled image.
+
+    The scaled detector keeps candidates down to 1 px from the border (the 3 px rule is
+    applied at full resolution) and thresholds with the windows of a full-resolution
+    detection scaled by one half (3..23 px there, 3 and 13 px here).
+    """
     params = cv2.aruco.DetectorParameters()
-    if refine:
-        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     params.cornerRefinementWinSize = 4
-    params.minDistanceToBorder = min_distance_to_border
+    if scaled:
+        params.minDistanceToBorder = 1
+        params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax = 3, 13
     dictionary = cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARY)
     return cv2.aruco.ArucoDetector(dictionary, params)
 
 
 def _module_px(quad: np.ndarray) -> float:
     """One bit of the marker [px]: the quad's mean side over the bits across its square."""
-    return float(np.linalg.norm(quad - np.roll(quad, -1, axis=0), axis=1).sum()) / (4 * _MARKER_MODULES)
+    d = quad[[1, 2, 3, 0]] - quad
+    return float(np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2).sum()) / (4 * _MARKER_MODULES)
 
 
 def _refine_corners(gray: np.ndarray, quads: list[np.ndarray], coarse_scale: float) -> list[np.ndarray]:
@@ -325,7 +335,7 @@ def _detect_scaled(
     h, w = gray.shape
     size = (max(round(w * scale), 1), max(round(h * scale), 1))
     small = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
-    corners, ids, rejected = _detector(True, 1).detectMarkers(small)
+    corners, ids, rejected = _detector(True).detectMarkers(small)
     factor = np.array([w / size[0], h / size[1]])
     m = _MIN_DISTANCE_TO_BORDER_PX
 
@@ -333,7 +343,8 @@ def _detect_scaled(
         return np.asarray((c.reshape(4, 2) + 0.5) * factor - 0.5, dtype=float)
 
     def near_border(quad: np.ndarray) -> bool:
-        return bool((quad < m).any() or (quad[:, 0] > w - 1 - m).any() or (quad[:, 1] > h - 1 - m).any())
+        lo, hi = quad.min(axis=0), quad.max(axis=0)
+        return bool(lo[0] < m or lo[1] < m or hi[0] > w - 1 - m or hi[1] > h - 1 - m)
 
     def fine_bits(quad: np.ndarray) -> bool:
         return _module_px(quad) / factor.max() < _EXACT_MODULE_PX
@@ -345,11 +356,16 @@ def _detect_scaled(
     found = [(i, quad) for (i, _), quad in zip(large, refined, strict=True)]
     # markers with fine bits (and candidates too fine to decode at this scale): the
     # full-resolution detector on a crop around each
-    fine = [(i, quad, 0.0) for i, quad in accepted if fine_bits(quad)]
-    fine += [(-1, quad, 0.0) for quad in map(full, rejected) if fine_bits(quad) and not near_border(quad)]
+    # (id if decoded in this frame, else -1; corners; slack; id to look for, else -1)
+    fine = [(i, quad, 0.0, i) for i, quad in accepted if fine_bits(quad)]
+    fine += [
+        (-1, quad, 0.0, -1)
+        for quad in map(full, rejected)
+        if fine_bits(quad) and _module_px(quad) >= _MIN_DECODABLE_MODULE_PX and not near_border(quad)
+    ]
     # where a marker was: it may have moved by up to half its size since
-    fine += [(d.marker_id, d.corners, 0.5 * _module_px(d.corners) * _MARKER_MODULES) for d in hints]
-    for marker_id, quad, slack in fine:
+    fine += [(-1, d.corners, 0.5 * _module_px(d.corners) * _MARKER_MODULES, d.marker_id) for d in hints]
+    for decoded_id, quad, slack, marker_id in fine:
         lo, hi = quad.min(axis=0) - slack, quad.max(axis=0) + slack
 
         def within(q: np.ndarray, lo: np.ndarray = lo, hi: np.ndarray = hi) -> bool:
@@ -364,8 +380,9 @@ def _detect_scaled(
         crop = _detect_full(gray[v0:v1, u0:u1], (u0, v0))
         crop = [(i, q) for i, q in crop if within(q) and not near_border(q)]
         found += crop
-        if marker_id >= 0 and not any(i == marker_id for i, _ in crop):
-            found += [(marker_id, _refine_corners(gray, [quad], scale)[0])]
+        if decoded_id >= 0 and not any(i == decoded_id for i, _ in crop):
+            # decoded at the scaled resolution but not in the crop: the refined corners
+            found += [(decoded_id, _refine_corners(gray, [quad], scale)[0])]
     return found
 
 
@@ -423,6 +440,10 @@ def _median(values: np.ndarray) -> float:
 # --------------------------------------------------------------------------- obstacles
 
 
+#: the support plane's hypotheses are scored on about this many grid pixels
+_RANSAC_SCORING_POINTS = 512
+
+
 @lru_cache(maxsize=8)
 def _ransac_draws(iterations: int) -> np.ndarray:
     """Fixed uniform draws in [0, 1), (iterations, 3): a deterministic RANSAC, no generator per frame."""
@@ -463,8 +484,11 @@ def fit_support_plane(frame: Frame, config: PerceptionConfig | None = None) -> I
     if not ok.any():
         return None
     coeffs = np.linalg.solve(M[ok], w[picks[ok]][..., None])[..., 0].T  # (3, k)
-    inliers = (A_near @ coeffs < 1.0) & (A_far @ coeffs > 1.0)  # (n, k)
-    mask = inliers[:, int(np.argmax(np.count_nonzero(inliers, axis=0)))]
+    # hypotheses scored on an evenly spread subset of the grid pixels
+    sub = slice(None, None, max(1, n // _RANSAC_SCORING_POINTS))
+    score = ((A_near[sub] @ coeffs < 1.0) & (A_far[sub] @ coeffs > 1.0)).sum(axis=0)
+    best = coeffs[:, int(np.argmax(score))]
+    mask = (A_near @ best < 1.0) & (A_far @ best > 1.0)
     # refit on the inliers (least squares in inverse depth), then take the refined plane's inliers
     sel = A[mask]
     sol = np.linalg.solve(sel.T @ sel, sel.T @ w[mask])
@@ -485,13 +509,17 @@ def foreground_mask(
     """
     cfg = config or PerceptionConfig()
     s = cfg.segmentation_stride
-    depth = np.asarray(frame.depth_m)[::s, ::s]
-    gh, gw = depth.shape
+    full = np.asarray(frame.depth_m)
+    gh, gw = -(-full.shape[0] // s), -(-full.shape[1] // s)
+    if gh * s == full.shape[0] and gw * s == full.shape[1]:
+        t = cv2.resize(full, (gw, gh), interpolation=cv2.INTER_NEAREST)  # = full[::s, ::s], contiguous
+    else:
+        t = full[::s, ::s].copy()
     a, b, c = np.float32(plane.a), np.float32(plane.b), np.float32(plane.c)
     w = (a * (np.arange(gw, dtype=np.float32) * s))[None, :] + (
         b * (np.arange(gh, dtype=np.float32) * s) + c
     )[:, None]
-    t = depth + np.float32(cfg.height_margin_m)
+    t += np.float32(cfg.height_margin_m)
     t *= w
     with np.errstate(invalid="ignore"):
         mask = t < 1.0
