@@ -511,10 +511,12 @@ def foreground_mask(
     s = cfg.segmentation_stride
     full = np.asarray(frame.depth_m)
     gh, gw = -(-full.shape[0] // s), -(-full.shape[1] // s)
+    t: np.ndarray
     if gh * s == full.shape[0] and gw * s == full.shape[1]:
-        t = cv2.resize(full, (gw, gh), interpolation=cv2.INTER_NEAREST)  # = full[::s, ::s], contiguous
+        # = full[::s, ::s], contiguous
+        t = np.asarray(cv2.resize(full, (gw, gh), interpolation=cv2.INTER_NEAREST), np.float32)
     else:
-        t = full[::s, ::s].copy()
+        t = full[::s, ::s].astype(np.float32)
     a, b, c = np.float32(plane.a), np.float32(plane.b), np.float32(plane.c)
     w = (a * (np.arange(gw, dtype=np.float32) * s))[None, :] + (
         b * (np.arange(gh, dtype=np.float32) * s) + c
