@@ -211,6 +211,8 @@ _COARSE_WINDOW = 0.6
 #: this at the detection scale [px] is detected again at full resolution, in a crop:
 #: the refinement from the scaled corners is only as good for larger bits
 _EXACT_MODULE_PX = 3.5
+#: the one adaptive-threshold window of the full-resolution detection in crops [px]
+_CROP_THRESHOLD_WINDOW_PX = 13
 #: bits below this at full resolution [px] are not decoded there either
 _MIN_DECODABLE_MODULE_PX = 2.0
 #: around such a candidate: half the largest adaptive-threshold window, the refinement
@@ -219,19 +221,23 @@ _CROP_MARGIN_PX = 20
 
 
 @lru_cache(maxsize=4)
-def _detector(scaled: bool = False) -> Any:
-    """OpenCV's detector, for full-resolution images or (``scaled``) for the scaled image.
+def _detector(kind: str = "full") -> Any:
+    """OpenCV's detector for full-resolution images, the ``"scaled"`` image or ``"crop"``s.
 
     The scaled detector keeps candidates down to 1 px from the border (the 3 px rule is
     applied at full resolution) and thresholds with the windows of a full-resolution
-    detection scaled by one half (3..23 px there, 3 and 13 px here).
+    detection scaled by one half (3..23 px there, 3 and 13 px here). The crop detector
+    thresholds with one window (``_CROP_THRESHOLD_WINDOW_PX``): each further window costs
+    a full identification and refinement of every marker again.
     """
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     params.cornerRefinementWinSize = 4
-    if scaled:
+    if kind == "scaled":
         params.minDistanceToBorder = 1
         params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax = 3, 13
+    elif kind == "crop":
+        params.adaptiveThreshWinSizeMin = params.adaptiveThreshWinSizeMax = _CROP_THRESHOLD_WINDOW_PX
     dictionary = cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARY)
     return cv2.aruco.ArucoDetector(dictionary, params)
 
@@ -319,9 +325,11 @@ def detect_markers(
     return sorted(out, key=lambda d: (d.marker_id, d.centre[1], d.centre[0]))
 
 
-def _detect_full(gray: np.ndarray, offset: tuple[int, int] = (0, 0)) -> list[tuple[int, np.ndarray]]:
+def _detect_full(
+    gray: np.ndarray, offset: tuple[int, int] = (0, 0), kind: str = "full"
+) -> list[tuple[int, np.ndarray]]:
     """(id, corners (4, 2) [px]) of the markers OpenCV finds in ``gray`` (at ``offset`` in the image)."""
-    corners, ids, _ = _detector().detectMarkers(gray)
+    corners, ids, _ = _detector(kind).detectMarkers(gray)
     if ids is None:
         return []
     quads = (c.reshape(4, 2).astype(float) + offset for c in corners)
@@ -335,7 +343,7 @@ def _detect_scaled(
     h, w = gray.shape
     size = (max(round(w * scale), 1), max(round(h * scale), 1))
     small = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
-    corners, ids, rejected = _detector(True).detectMarkers(small)
+    corners, ids, rejected = _detector("scaled").detectMarkers(small)
     factor = np.array([w / size[0], h / size[1]])
     m = _MIN_DISTANCE_TO_BORDER_PX
 
@@ -377,7 +385,7 @@ def _detect_scaled(
         u0, v0 = (max(math.floor(x) - _CROP_MARGIN_PX, 0) for x in lo)
         u1 = min(math.ceil(hi[0]) + _CROP_MARGIN_PX + 1, w)
         v1 = min(math.ceil(hi[1]) + _CROP_MARGIN_PX + 1, h)
-        crop = _detect_full(gray[v0:v1, u0:u1], (u0, v0))
+        crop = _detect_full(gray[v0:v1, u0:u1], (u0, v0), "crop")
         crop = [(i, q) for i, q in crop if within(q) and not near_border(q)]
         found += crop
         if decoded_id >= 0 and not any(i == decoded_id for i, _ in crop):
