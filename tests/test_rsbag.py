@@ -6,7 +6,7 @@ import sqlite3
 
 import numpy as np
 import pytest
-from fixtures.realsense_envs import make_recording
+from fixtures.realsense_envs import make_recording, play_with_pyrealsense2
 
 from drivers.camera import rsbag as rs
 from vscbf_service.errors import CameraError
@@ -263,3 +263,29 @@ def test_align_to_color(recording):
     assert set(np.unique(raw[raw > 0])) <= set(np.unique(expected["depth"][0]))
     with pytest.raises(RuntimeError, match="colour only"):
         rs.align(rs.stream.depth)
+
+
+@pytest.mark.parametrize(("version", "suffix", "tol_units"), [("2.57", ".bag", 0), ("2.59", ".db3", 6)])
+def test_align_matches_librealsense(tmp_path, version, suffix, tol_units):
+    """rsbag.align against pyrealsense2's rs.align on the same recording, with real extrinsics.
+
+    2.57's x86 wheel aligns with its SSE path, which rsbag follows: identical pixels.
+    2.59 takes its scalar path, which rounds footprints differently: pixels land at most
+    one colour pixel apart (the fixture's depth ramp: 2-3 units per pixel).
+    """
+    path = tmp_path / f"ext{suffix}"
+    make_recording(version, path, "--frames", "3", "--baseline-m", "0.015")
+    theirs = play_with_pyrealsense2(path, version, "--align")
+    pipe, _ = play(path)
+    align = rs.align(rs.stream.color)
+    ours = {}
+    for fs in drain(pipe):
+        depth = align.process(fs).get_depth_frame()
+        ours[depth.get_frame_number()] = np.asanyarray(depth.get_data()).astype(int)
+    pipe.stop()
+    for j, (number, _) in enumerate(theirs["frame_number"]):
+        a, b = ours[int(number)], theirs["depth"][j].astype(int)
+        assert a.shape == b.shape
+        assert np.mean((a > 0) == (b > 0)) >= (1.0 if tol_units == 0 else 0.97)
+        both = (a > 0) & (b > 0)
+        assert np.mean(np.abs(a[both] - b[both]) <= tol_units) >= (1.0 if tol_units == 0 else 0.97)

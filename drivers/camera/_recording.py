@@ -15,6 +15,7 @@ pyrealsense2.
 from __future__ import annotations
 
 import abc
+import math
 import re
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -104,6 +105,40 @@ ROS_ENCODINGS = {
 
 
 @dataclass(frozen=True)
+class Extrinsics:
+    """A rigid transform from the stream group's reference to a stream: p_stream = R p_ref + t.
+
+    ``group`` is the extrinsics group (the ``tf/<n>`` topic suffix); ``rotation`` is
+    row-major (3, 3), ``translation_m`` (3,) [m]. Only streams of one group are related.
+    """
+
+    group: int
+    rotation: tuple[float, ...]
+    translation_m: tuple[float, float, float]
+
+    @property
+    def R(self) -> np.ndarray:
+        """Rotation matrix (3, 3)."""
+        return np.array(self.rotation, dtype=float).reshape(3, 3)
+
+    @property
+    def t(self) -> np.ndarray:
+        """Translation (3,) [m]."""
+        return np.array(self.translation_m, dtype=float)
+
+
+def quaternion_matrix(x: float, y: float, z: float, w: float) -> tuple[float, ...]:
+    """Row-major rotation matrix of a (normalised) quaternion."""
+    n = math.sqrt(x * x + y * y + z * z + w * w) or 1.0
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return (
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
 class StreamSpec:
     """One recorded video stream: ``sensor`` index, stream ``index``, nominal ``fps`` [Hz]."""
 
@@ -113,6 +148,8 @@ class StreamSpec:
     fps: int
     format: str
     intrinsics: StreamIntrinsics
+    #: transform from the stream's extrinsics group reference; None when not recorded
+    extrinsics: Extrinsics | None = None
 
     @property
     def name(self) -> str:
@@ -161,6 +198,18 @@ class Recording(abc.ABC):
     def error(self, problem: str) -> RecordingError:
         """A :class:`RecordingError` for this file."""
         return RecordingError(self.path, problem)
+
+
+def stream_to_stream(source: StreamSpec, target: StreamSpec) -> tuple[np.ndarray, np.ndarray] | None:
+    """Rotation (3, 3) and translation (3,) [m] taking ``source``-camera points into ``target``'s.
+
+    None when the recording relates the two streams by no common extrinsics group.
+    """
+    a, b = source.extrinsics, target.extrinsics
+    if a is None or b is None or a.group != b.group:
+        return None
+    R = b.R @ a.R.T
+    return R, b.t - R @ a.t
 
 
 def check_image(path: Path, spec: StreamSpec, data: np.ndarray, where: str) -> np.ndarray:

@@ -15,6 +15,7 @@ deserializer refuses, so Image messages are parsed here field by field.
 from __future__ import annotations
 
 import contextlib
+import re
 import struct
 from collections.abc import Iterator
 from pathlib import Path
@@ -25,6 +26,7 @@ from drivers.camera._recording import (
     ROS_ENCODINGS,
     STREAM_TOPIC,
     Distortion,
+    Extrinsics,
     RawFrame,
     Recording,
     RecordingError,
@@ -32,9 +34,11 @@ from drivers.camera._recording import (
     StreamKind,
     StreamSpec,
     f32,
+    quaternion_matrix,
     unpack_rows,
 )
 
+_TF_TOPIC = re.compile(r"/tf/(\d+)$")
 #: the oldest layout read here (version 2 used /camera/rs_* topics)
 MIN_FILE_VERSION = 3
 
@@ -148,6 +152,7 @@ class Ros1Recording(Recording):
             if c.topic == "/file_version"
             or c.topic.endswith(("/info", "/info/camera_info"))
             or OPTION_TOPIC.match(c.topic)
+            or _TF_TOPIC.search(c.topic)
         ]
         first = self._first(wanted)
         version = int(first["/file_version"].data)
@@ -190,7 +195,17 @@ class Ros1Recording(Recording):
                 model,
                 coeffs + (0.0,) * (5 - len(coeffs)),
             )
-            spec = StreamSpec(kind, index, sensor, int(info.fps), fmt, intr)
+            extrinsics = None
+            for tf_topic, msg in first.items():
+                tf = _TF_TOPIC.search(tf_topic)
+                if tf and tf_topic.startswith(prefix + "tf/"):
+                    r, t = msg.rotation, msg.translation
+                    extrinsics = Extrinsics(
+                        int(tf.group(1)),
+                        quaternion_matrix(float(r.x), float(r.y), float(r.z), float(r.w)),
+                        (float(t.x), float(t.y), float(t.z)),
+                    )
+            spec = StreamSpec(kind, index, sensor, int(info.fps), fmt, intr, extrinsics)
             streams.append(spec)
             self._image_conns[topic] = (spec, conn)
         if not streams:

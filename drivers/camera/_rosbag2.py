@@ -17,6 +17,7 @@ bgr8"``) and ``.../image/data/compressedDepth`` (``"16UC1; compressedDepth png"`
 
 from __future__ import annotations
 
+import re
 import sqlite3
 from collections.abc import Iterator
 from pathlib import Path
@@ -29,6 +30,7 @@ from drivers.camera._recording import (
     ROS_ENCODINGS,
     STREAM_TOPIC,
     Distortion,
+    Extrinsics,
     RawFrame,
     Recording,
     StreamIntrinsics,
@@ -164,6 +166,23 @@ class Rosbag2Recording(Recording):
                     except (TypeError, ValueError) as error:
                         raise self.error(f"{name}: depth units {msg.data!r} are not a number") from error
 
+    def _extrinsics(self, topic_id: int, name: str, typ: str) -> Extrinsics:
+        """``rotation=9 numbers (column-major);translation=3 numbers`` on ``.../tf/ref_<n>``."""
+        msg = self._first(topic_id, typ, name)
+        kv = parse_key_values(str(getattr(msg, "data", "")))
+        try:
+            r = [float(x) for x in kv["rotation"].split(",")]
+            t = [float(x) for x in kv["translation"].split(",")]
+            group = int(re.sub(r"\D", "", name.rsplit("/", 1)[1]) or 0)
+            if len(r) != 9 or len(t) != 3:
+                raise ValueError("need 9 rotation and 3 translation numbers")
+        except (KeyError, ValueError) as error:
+            raise self.error(f"{name}: unreadable extrinsics {kv} ({error})") from error
+        rotation = tuple(
+            float(x) for x in np.array(r).reshape(3, 3).T.reshape(-1)
+        )  # column-major in the file
+        return Extrinsics(group, rotation, (t[0], t[1], t[2]))
+
     def _stream(self, prefix: str, sensor: int, kind: StreamKind, index: int) -> StreamSpec:
         by_name = {name: (i, typ) for i, (name, typ) in self._topics.items()}
         fields: dict[str, dict[str, str]] = {}
@@ -195,7 +214,11 @@ class Rosbag2Recording(Recording):
             fps = int(float(info.get("fps", "0")))
         except (KeyError, ValueError) as error:
             raise self.error(f"{prefix}/camera_info: unreadable intrinsics {cam} ({error})") from error
-        return StreamSpec(kind, index, sensor, fps, fmt, intr)
+        extrinsics = None
+        for topic_id, (name, typ) in self._topics.items():
+            if name.startswith(prefix + "/tf/") and typ == "std_msgs/msg/String":
+                extrinsics = self._extrinsics(topic_id, name, typ)
+        return StreamSpec(kind, index, sensor, fps, fmt, intr, extrinsics)
 
     def _decode(self, spec: StreamSpec, msgtype: str, msg: Any, where: str) -> np.ndarray:
         if msgtype == "sensor_msgs/msg/Image":

@@ -50,6 +50,7 @@ from drivers.camera._recording import (
     RecordingError,
     StreamKind,
     StreamSpec,
+    stream_to_stream,
 )
 
 __all__ = [
@@ -380,9 +381,10 @@ class composite_frame:  # noqa: N801
 class align:  # noqa: N801
     """Depth aligned to another stream (``rs.align``), in software; see :mod:`._align`.
 
-    Only alignment to colour is supported, with identity depth-to-colour extrinsics
-    (the recorded ``tf`` transforms are not read): exact for streams that share an
-    optical centre, about the stereo baseline's parallax off for a raw D435i recording.
+    Only alignment to colour is supported. The depth-to-colour extrinsics are the
+    recorded ones (``tf`` topics); identity when the file relates the streams by none.
+    The pixels equal those of pyrealsense2 2.57's ``rs.align`` on x86 (its SSE path);
+    2.59's scalar path rounds footprints differently (at most a pixel apart).
     """
 
     def __init__(self, align_to: stream):
@@ -401,9 +403,12 @@ class align:  # noqa: N801
             return frames
         d_spec, c_spec = depth.profile.spec, color.profile.spec
         depth_k, color_k = to_intrinsics(d_spec.intrinsics), to_intrinsics(c_spec.intrinsics)
-        if same_geometry(depth_k, color_k):
+        extrinsics = stream_to_stream(d_spec, c_spec)
+        R, t = extrinsics if extrinsics is not None else (np.eye(3), np.zeros(3))
+        rigid_identity = np.allclose(R, np.eye(3), atol=1e-9) and np.allclose(t, 0, atol=1e-9)
+        if rigid_identity and same_geometry(depth_k, color_k):
             return frames
-        data = align_depth_to_color(depth.get_data(), depth.get_units(), depth_k, color_k)
+        data = align_depth_to_color(depth.get_data(), depth.get_units(), depth_k, color_k, R, t)
         data.flags.writeable = False
         spec = replace(d_spec, intrinsics=c_spec.intrinsics)
         raw = replace(depth.raw, stream=spec, data=data)
