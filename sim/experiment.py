@@ -34,6 +34,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import mujoco
 import numpy as np
 
@@ -159,6 +160,36 @@ def point_measurement(point: PointResult) -> PointMeasurement | None:
     return PointMeasurement(np.asarray(obs.y_px, dtype=float), float(obs.depth_m))
 
 
+#: the object's feature point lies this many half-diagonals from its marker's centre
+FEATURE_EXTENT = 1.6
+#: the black square's corners in OpenCV's order, in half-sides of the square
+_UNIT_SQUARE = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+
+
+def _plane_depth(frame: Frame, centre: np.ndarray, corners: np.ndarray, y_px: np.ndarray) -> float | None:
+    """Depth [m] at ``y_px`` of the plane that carries a marker (its corners), or None.
+
+    On a plane the inverse depth is affine in the pixels: 1/z = a u + b v + c, fitted by
+    least squares to the valid depths inside the marker (its quad shrunk by 0.8).
+    """
+    quad = centre + 0.8 * (corners - centre)
+    h, w = frame.height, frame.width
+    u0, v0 = max(int(quad[:, 0].min()), 0), max(int(quad[:, 1].min()), 0)
+    u1, v1 = min(int(quad[:, 0].max()) + 2, w), min(int(quad[:, 1].max()) + 2, h)
+    if u1 <= u0 or v1 <= v0:
+        return None
+    mask = np.zeros((v1 - v0, u1 - u0), dtype=np.uint8)
+    cv2.fillConvexPoly(mask, np.round(quad - [u0, v0]).astype(np.int32), 1)
+    z = np.asarray(frame.depth_m)[v0:v1, u0:u1]
+    vv, uu = np.nonzero(mask.astype(bool) & np.isfinite(z))
+    if vv.size < 12:
+        return None
+    A = np.stack([uu + u0, vv + v0, np.ones_like(uu)], axis=1).astype(float)
+    coeffs = np.linalg.lstsq(A, 1.0 / z[vv, uu].astype(float), rcond=None)[0]
+    inv = float(coeffs @ [y_px[0], y_px[1], 1.0])
+    return 1.0 / inv if inv > 1e-3 else None
+
+
 # --------------------------------------------------------------------------- scripted motion
 
 
@@ -223,38 +254,41 @@ def flange_yaw(R: np.ndarray) -> float:
 
 
 class ContactCounter:
-    """Counts contact episodes between the robot's end (gripper, camera, flange) and obstacles.
+    """Counts collisions: contact episodes between the robot's end (gripper, camera, flange) and obstacles.
 
-    Called after every physics step; an episode starts when some robot–obstacle geom
-    pair touches after a step in which none did.
+    Called after every physics step. An episode starts when some robot–obstacle geom pair
+    touches after at least ``gap_steps`` physics steps without any such contact (so the
+    chatter of one impact counts once).
     """
 
-    def __init__(self, model: mujoco.MjModel, spec: SceneSpec):
+    def __init__(self, model: mujoco.MjModel, spec: SceneSpec, gap_steps: int = 50):
         def geoms(body: str) -> set[int]:
             b = model.body(body).id
             return {g for g in range(model.ngeom) if model.geom_bodyid[g] == b}
 
         self._robot = set().union(*(geoms(b) for b in ROBOT_CLEARANCE_BODIES))
         self._obstacles = set().union(*(geoms(o.name) for o in spec.obstacles))
+        self.gap_steps = gap_steps
         self.episodes = 0
-        self.touching = False
         self.steps_in_contact = 0
+        self._free_steps = gap_steps
 
     def __call__(self, data: mujoco.MjData) -> None:
         """Update from the contacts of the last physics step."""
         touching = False
         if data.ncon:
-            pairs = data.contact.geom[: data.ncon]
-            for g1, g2 in pairs:
+            for g1, g2 in data.contact.geom[: data.ncon]:
                 a, b = int(g1), int(g2)
                 if (a in self._robot and b in self._obstacles) or (b in self._robot and a in self._obstacles):
                     touching = True
                     break
         if touching:
             self.steps_in_contact += 1
-            if not self.touching:
+            if self._free_steps >= self.gap_steps:
                 self.episodes += 1
-        self.touching = touching
+            self._free_steps = 0
+        else:
+            self._free_steps += 1
 
 
 # --------------------------------------------------------------------------- the loop
@@ -302,7 +336,8 @@ class ClosedLoop:
     """One rendered closed loop: scene, robot, camera, perception, control core, records.
 
     ``frame_filter`` may alter each rendered frame before perception (depth noise and
-    holes); ``noise`` may alter the measurements before the core (pixel noise).
+    holes); ``noise`` may alter the measurements before the core (pixel noise);
+    ``camera`` is the true camera when the frames are remapped (default: the scene's).
     """
 
     def __init__(
@@ -315,6 +350,7 @@ class ClosedLoop:
         settings: ExperimentSettings | None = None,
         frame_filter: FrameFilter | None = None,
         noise: MeasurementNoise | None = None,
+        camera: cm.CameraTruth | None = None,
     ):
         self.cfg = cfg
         self.spec = spec
@@ -326,11 +362,13 @@ class ClosedLoop:
         self.kin = UR3Kinematics(cfg.robot.flange_frame)
         self.core = ControlCore(cfg, self.kin)
         self.renderer = RgbdRenderer.for_scene(self.model, spec)
-        self.perception = Perception(spec.object.marker.marker_id, spec.place.marker.marker_id, spec.obstacle_ids)
+        self.perception = Perception(
+            spec.object.marker.marker_id, spec.place.marker.marker_id, spec.obstacle_ids
+        )
         self.obstacle_names = {o.marker.marker_id: o.name for o in spec.obstacles}
         self.clearance = ClearanceMonitor(self.model, spec)
         self.contacts = ContactCounter(self.model, spec)
-        self.camera = true_camera(spec)
+        self.camera = camera if camera is not None else true_camera(spec)
         self.size_px = (spec.camera.width_px, spec.camera.height_px)
         self.dt = 1.0 / cfg.loop.rate_hz
         self.recorder = RunRecorder(record_path) if record_path is not None else None
@@ -351,29 +389,39 @@ class ClosedLoop:
     def feature(self, point: PointResult) -> PointMeasurement | None:
         """The tracked feature point of a marker.
 
-        The place marker's feature is its centre. The object's is the corner of its black
-        square that is lowest-right in the image at first sighting (then always the same
-        physical corner): y_d1 = [461, 460] lies 20 px from the image's bottom edge, where a
-        marker centred on it would be cut by the border and lost. Its depth is the median
-        of the valid depths in a 5x5 window at the corner (the corner lies on the plate).
+        The place marker's feature is its centre. The object's is a point rigidly attached
+        to its marker's plane: ``FEATURE_EXTENT`` half-diagonals out from the centre,
+        through the corner of the black square that is lowest (then rightmost) in the image
+        at first sighting (then always through the same physical corner). y_d1 = [461, 460]
+        lies 20 px from the image's bottom edge: a marker centred on it, or even with its
+        corner on it, would touch the border and be lost. The pixel is mapped exactly
+        through the homography of the four detected corners; its depth is the marker
+        plane's (inverse depth, affine in the pixels on a plane, fitted to the valid depths
+        inside the marker) at that pixel.
         """
         meas = point_measurement(point)
         if self.tracked != "object" or meas is None or point.detection is None or self.last_frame is None:
             return meas
         corners = point.detection.corners
         if self.corner_index is None:
-            self.corner_index = int(np.argmax(corners.sum(axis=1)))
+            self.corner_index = int(np.argmax(corners[:, 1] + 0.25 * corners[:, 0]))
             self._corner_local_m = self._corner_in_object(corners[self.corner_index])
-        y = corners[self.corner_index]
-        u, v = round(float(y[0])), round(float(y[1]))
-        depth = np.asarray(self.last_frame.depth_m)[max(v - 2, 0) : v + 3, max(u - 2, 0) : u + 3]
-        valid = depth[np.isfinite(depth)]
-        if valid.size < 3:
+        H = cv2.getPerspectiveTransform(_UNIT_SQUARE.astype(np.float32), corners.astype(np.float32))
+        local = FEATURE_EXTENT * _UNIT_SQUARE[self.corner_index]
+        y = cv2.perspectiveTransform(local.reshape(1, 1, 2).astype(np.float64), H).reshape(2)
+        w, h = self.size_px
+        if not (0.0 <= y[0] <= w - 1 and 0.0 <= y[1] <= h - 1):
             return None
-        return PointMeasurement(np.asarray(y, dtype=float), float(np.median(valid)))
+        depth = _plane_depth(self.last_frame, point.detection.centre, corners, y)
+        if depth is None:
+            return None
+        return PointMeasurement(np.asarray(y, dtype=float), depth)
 
     def _corner_in_object(self, y_px: np.ndarray) -> np.ndarray:
-        """Which corner of the black square (object frame [m]) projects nearest ``y_px`` (truth)."""
+        """The feature point in the object frame [m], through the corner projecting nearest ``y_px``.
+
+        Ground truth (for θ's error only): the true camera projects the four corners.
+        """
         half = self.spec.object.marker.size_m / 2
         top = self.spec.object.size_m[2] / 2 + 0.001
         R, p = self.sim.body_pose("object")
@@ -381,12 +429,12 @@ class ClosedLoop:
         best, best_d = np.zeros(3), math.inf
         for sx in (-1.0, 1.0):
             for sy in (-1.0, 1.0):
-                local = np.array([sx * half, sy * half, top])
-                y, _ = cm.project(self.camera, flange, p + R @ local)
+                corner = np.array([sx * half, sy * half, top])
+                y, _ = cm.project(self.camera, flange, p + R @ corner)
                 d = float(np.linalg.norm(y - y_px))
                 if d < best_d:
-                    best, best_d = local, d
-        return best
+                    best, best_d = corner, d
+        return np.array([FEATURE_EXTENT * best[0], FEATURE_EXTENT * best[1], top])
 
     def tracked_point_m(self) -> np.ndarray:
         """The true position [m] of the tracked feature point (base frame)."""
@@ -470,7 +518,7 @@ class ClosedLoop:
             reason = f"{type(error).__name__}: {error}"
         self.stats.control_s.append(time.perf_counter() - t0)
         try:
-            self.robot.speedj(u, self.settings.accel_rad_s2, self.settings.command_time_s)
+            self.robot.speedj(u.tolist(), self.settings.accel_rad_s2, self.settings.command_time_s)
         except CommandRefusedError as error:
             self.robot.stopj(self.settings.accel_rad_s2)
             u = np.zeros(6)
@@ -615,10 +663,7 @@ def run_paper_task(
     try:
         loop.excite()
         grasp = loop.servo("servo_grasp", np.array(s.y_d1_px))
-        if not grasp.converged:
-            failure = f"servo to y_d1: {grasp.reason}"
-        else:
-            failure = _grasp(loop)
+        failure = _grasp(loop) if grasp.converged else f"servo to y_d1: {grasp.reason}"
         if not failure:
             loop.track("place")
             place = loop.servo("servo_place", np.array(s.y_d2_px))

@@ -1,48 +1,125 @@
-"""PNG plots of a closed-loop run (matplotlib, headless)."""
+"""PNG plots of a closed-loop run (matplotlib, headless).
+
+:func:`plot_run` draws a :class:`RunSeries`, the arrays that every run gives: the
+kinematic demo's :class:`~sim.kinematic.KinematicRun` (:func:`series_from_kinematic`)
+and the rendered experiment's run record (:func:`series_from_record`, from
+``sim.run_record.RunRecord``), so both give the same plots.
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 
+@dataclass(frozen=True)
+class RunSeries:
+    """Per-cycle arrays of a run (NaN where a value is missing).
+
+    ``t_s`` (N,) [s]; ``h`` (N, n) [m] per obstacle in ``names``; ``dy_norm_px`` (N,)
+    [px]; ``theta_rel_err`` (N,); ``u_nom``, ``u`` (N, 6) [rad/s]; ``y_px`` (N, 2) [px];
+    ``phase`` (N,); ``clearance_m`` (N,) [m] or None (the true clearance, simulation only).
+    """
+
+    mode: str
+    names: tuple[str, ...]
+    t_s: np.ndarray
+    h: np.ndarray
+    dy_norm_px: np.ndarray
+    theta_rel_err: np.ndarray
+    u_nom: np.ndarray
+    u: np.ndarray
+    y_px: np.ndarray
+    phase: tuple[str, ...]
+    image_size_px: tuple[int, int] = (640, 480)
+    clearance_m: np.ndarray | None = None
+
+
+def series_from_kinematic(run: Any) -> RunSeries:
+    """The series of a :class:`sim.kinematic.KinematicRun`."""
+    n = len(run.t_s)
+    return RunSeries(
+        mode=run.mode,
+        names=tuple(run.names),
+        t_s=np.asarray(run.t_s, dtype=float),
+        h=np.array(run.h, dtype=float).reshape(n, len(run.names)),
+        dy_norm_px=np.asarray(run.dy_norm_px, dtype=float),
+        theta_rel_err=np.asarray(run.theta_rel_err, dtype=float),
+        u_nom=np.array(run.u_nom, dtype=float).reshape(n, -1),
+        u=np.array(run.u, dtype=float).reshape(n, -1),
+        y_px=np.array(run.y_px, dtype=float).reshape(n, 2),
+        phase=tuple(run.phase),
+    )
+
+
+def series_from_record(record: Any, image_size_px: tuple[int, int] = (640, 480)) -> RunSeries:
+    """The series of a loaded run record (``sim.run_record.RunRecord``)."""
+    return RunSeries(
+        mode=record.mode,
+        names=tuple(record.names),
+        t_s=np.asarray(record.t_s, dtype=float),
+        h=np.asarray(record.h, dtype=float),
+        dy_norm_px=np.asarray(record.dy_norm_px, dtype=float),
+        theta_rel_err=np.asarray(record.theta_rel_err, dtype=float),
+        u_nom=np.asarray(record.u_nom, dtype=float),
+        u=np.asarray(record.u, dtype=float),
+        y_px=np.asarray(record.y_px, dtype=float),
+        phase=tuple(record.phase),
+        image_size_px=image_size_px,
+        clearance_m=np.asarray(record.clearance_m, dtype=float),
+    )
+
+
 def plot_kinematic_run(run: object, out_dir: Path) -> list[Path]:
     """h_i(t) (the paper's Fig. 2), ‖Δy‖(t), θ̂ error and joint speeds; returns the files."""
+    return plot_run(series_from_kinematic(run), out_dir)
+
+
+def plot_run(s: RunSeries, out_dir: Path) -> list[Path]:
+    """Write the run's PNG plots into ``out_dir``; returns the files.
+
+    ``h.png`` (h_i(t) as in the paper's Fig. 2), ``pixel_error.png`` (‖Δy‖(t)),
+    ``theta_error.png`` (θ̂ against the truth), ``joint_speeds.png`` (nominal against
+    filtered), ``image_trajectory.png`` (the tracked point per phase) and, with a true
+    clearance, ``clearance.png``.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    t = np.asarray(run.t_s)  # type: ignore[attr-defined]
+    t = s.t_s
     out_dir.mkdir(parents=True, exist_ok=True)
     files = []
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    h = np.array(run.h) if run.h and len(run.names) else np.zeros((len(t), 0))  # type: ignore[attr-defined]
-    for i, name in enumerate(run.names):  # type: ignore[attr-defined]
-        ax.plot(t, h[:, i], label=name)
+    for i, name in enumerate(s.names):
+        ax.plot(t, s.h[:, i], label=name)
     ax.axhline(0.0, color="k", lw=0.8)
-    ax.set(xlabel="t [s]", ylabel="h_i [m]", title=f"VS-CBF h_i(t), mode {run.mode}")  # type: ignore[attr-defined]
-    if len(run.names):  # type: ignore[attr-defined]
+    ax.set(xlabel="t [s]", ylabel="h_i [m]", title=f"VS-CBF h_i(t), mode {s.mode}")
+    if s.names:
         ax.legend()
     files.append(_save(fig, out_dir / "h.png"))
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    ax.semilogy(t, np.maximum(run.dy_norm_px, 1e-6))  # type: ignore[attr-defined]
+    with np.errstate(invalid="ignore"):
+        ax.semilogy(t, np.maximum(s.dy_norm_px, 1e-6))
     ax.set(xlabel="t [s]", ylabel="‖Δy‖ [px]", title="image error")
     files.append(_save(fig, out_dir / "pixel_error.png"))
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    ax.semilogy(t, np.maximum(run.theta_rel_err, 1e-9))  # type: ignore[attr-defined]
+    with np.errstate(invalid="ignore"):
+        ax.semilogy(t, np.maximum(s.theta_rel_err, 1e-9))
     ax.set(xlabel="t [s]", ylabel="‖θ̂ − θ‖ / ‖θ‖", title="target estimator error")
     files.append(_save(fig, out_dir / "theta_error.png"))
 
     fig, axes = plt.subplots(6, 1, figsize=(7, 9), sharex=True)
-    u_nom, u = np.array(run.u_nom), np.array(run.u)  # type: ignore[attr-defined]
     for j, a in enumerate(axes):
-        a.plot(t, u_nom[:, j], "--", lw=0.9, label="û (nominal)")
-        a.plot(t, u[:, j], lw=0.9, label="u (filtered)")
+        a.plot(t, s.u_nom[:, j], "--", lw=0.9, label="û (nominal)")
+        a.plot(t, s.u[:, j], lw=0.9, label="u (filtered)")
         a.set_ylabel(f"q̇{j + 1}")
     axes[0].legend(loc="upper right", fontsize=7)
     axes[-1].set_xlabel("t [s]")
@@ -50,17 +127,31 @@ def plot_kinematic_run(run: object, out_dir: Path) -> list[Path]:
     files.append(_save(fig, out_dir / "joint_speeds.png"))
 
     fig, ax = plt.subplots(figsize=(6, 4.5))
-    y = np.array(run.y_px)  # type: ignore[attr-defined]
-    ax.plot(y[:, 0], y[:, 1], lw=1)
-    ax.set(xlim=(0, 640), ylim=(480, 0), xlabel="u [px]", ylabel="v [px]", title="target in the image")
+    phases = list(dict.fromkeys(s.phase))
+    for phase in phases:
+        mask = np.array([p == phase for p in s.phase])
+        y = np.where(mask[:, None], s.y_px, np.nan)
+        if np.isfinite(y).any():
+            ax.plot(y[:, 0], y[:, 1], lw=1, label=phase)
+    w, h = s.image_size_px
+    ax.set(xlim=(0, w), ylim=(h, 0), xlabel="u [px]", ylabel="v [px]", title="tracked point in the image")
+    if len(phases) > 1:
+        ax.legend(fontsize=7)
     files.append(_save(fig, out_dir / "image_trajectory.png"))
+
+    if s.clearance_m is not None:
+        fig, ax = plt.subplots(figsize=(7, 4))
+        ax.plot(t, s.clearance_m, label="true clearance")
+        ax.axhline(0.0, color="k", lw=0.8)
+        ax.set(xlabel="t [s]", ylabel="[m]", title="true clearance (gripper, camera, flange to obstacles)")
+        files.append(_save(fig, out_dir / "clearance.png"))
     return files
 
 
-def _save(fig: object, path: Path) -> Path:
-    fig.tight_layout()  # type: ignore[attr-defined]
-    fig.savefig(path, dpi=110)  # type: ignore[attr-defined]
+def _save(fig: Any, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
-    plt.close(fig)  # type: ignore[arg-type]
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
     return path

@@ -1,0 +1,126 @@
+"""The ``vscbf experiment`` subcommands: ``paper`` (the grasp-and-place task) and ``campaign``.
+
+:func:`register` adds the group to the ``vscbf`` parser's subparsers;
+``python -m sim.experiment_cli ...`` runs it on its own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from vscbf_service.errors import VscbfError
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, float) and not math.isfinite(x):
+        return None if math.isnan(x) else ("inf" if x > 0 else "-inf")
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    return x
+
+
+def _cmd_paper(args: argparse.Namespace) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import dataclasses
+
+    from sim.experiment import ExperimentSettings, preset_config, run_paper_task, with_mode
+    from sim.run_record import load_run_record
+    from sim.scene import load_scene
+    from vscbf_service.config import load_config
+    from vscbf_service.plots import plot_run, series_from_record
+
+    cfg = load_config(args.config) if args.config else preset_config(args.gains)
+    cfg = with_mode(cfg, args.mode)
+    spec = load_scene(args.scene)
+    settings = dataclasses.replace(ExperimentSettings(), servo_timeout_s=args.servo_timeout)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    result = run_paper_task(cfg, spec, out_dir=out, settings=settings)
+    summary = dict(result.summary)
+    summary["gains"] = args.config or args.gains
+    summary["scene"] = args.scene
+    record = load_run_record(out, mode=args.mode)
+    files = plot_run(series_from_record(record, (spec.camera.width_px, spec.camera.height_px)), out)
+    summary["plots"] = [str(f) for f in files]
+    summary["record"] = str(result.record_path)
+    (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
+    print(json.dumps(_jsonable(summary), indent=2))
+    ok = (
+        summary["converged"] and summary["placed"] and float(summary["min_h"]) >= 0  # type: ignore[arg-type]
+        and float(summary["min_clearance_m"]) > 0  # type: ignore[arg-type]
+    )
+    if summary["finding"]:
+        print(f"finding: {summary['finding']}", file=sys.stderr)
+    return 0 if ok else 1
+
+
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import dataclasses
+
+    from sim.campaign import CampaignSettings, markdown_table, run_campaign
+
+    settings = dataclasses.replace(CampaignSettings(), scale=args.scale)
+    table = run_campaign(
+        args.trials, args.seed, out_dir=Path(args.out), jobs=args.jobs, settings=settings,
+        preset=args.gains, progress=not args.quiet,
+    )
+    print(markdown_table(table))
+    print(json.dumps(_jsonable(table), indent=2))
+    return 0
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``experiment`` subcommand group (``paper``, ``campaign``) to an argparse subparsers object."""
+    exp = subparsers.add_parser("experiment", help="the rendered MuJoCo experiments (issue 3)")
+    sub = exp.add_subparsers(dest="experiment", metavar="EXPERIMENT", required=True)
+
+    paper = sub.add_parser(
+        "paper", help="the paper's grasp-and-place task (y_d1 = [461, 460], then y_d2 = [359, 258])"
+    )
+    paper.add_argument("--out", default="runs/experiment-paper", help="output directory")
+    paper.add_argument("--mode", choices=["exact", "paper", "off"], default="exact", help="safety filter")
+    paper.add_argument(
+        "--gains", choices=["tuned", "paper"], default="tuned",
+        help="gain preset: the project's tuned defaults (config/core.toml) "
+        "or the paper's (config/paper-gains.toml)",
+    )
+    paper.add_argument("--config", help="a configuration file (overrides --gains)")
+    paper.add_argument("--scene", default="paper", help="scene name or TOML file")
+    paper.add_argument("--servo-timeout", type=float, default=40.0, help="per servo phase [s] (simulated)")
+    paper.set_defaults(func=_cmd_paper)
+
+    camp = sub.add_parser("campaign", help="randomized trials for the arms exact, paper, off and IBVS")
+    camp.add_argument("--trials", type=int, default=100)
+    camp.add_argument("--seed", type=int, default=0)
+    camp.add_argument("--out", default="runs/experiment-campaign", help="output directory")
+    camp.add_argument("--jobs", type=int, default=None, help="worker processes (default: min(2, cores))")
+    camp.add_argument("--scale", type=float, default=0.75, help="render resolution relative to 640x480")
+    camp.add_argument("--gains", choices=["tuned", "paper"], default="tuned")
+    camp.add_argument("--quiet", action="store_true", help="no progress bar")
+    camp.set_defaults(func=_cmd_campaign)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m sim.experiment_cli paper|campaign ...``."""
+    parser = argparse.ArgumentParser(prog="vscbf")
+    register(parser.add_subparsers(dest="command", metavar="COMMAND", required=True))
+    args = parser.parse_args(["experiment", *(argv if argv is not None else sys.argv[1:])])
+    try:
+        return int(args.func(args))
+    except VscbfError as error:
+        print(f"vscbf: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
