@@ -237,8 +237,10 @@ def test_scaled_detection_is_as_accurate_as_a_full_resolution_one(side_px):
         if not full:
             continue
         (f,), (h,) = full, half
-        if side_px < 56:  # bits under 3.5 px at half resolution: the full-resolution detector
-            assert np.abs(h.corners - f.corners).max() < 1e-3
+        if side_px < 56:  # bits under 3.5 px at half resolution: detected again in a crop
+            # (two threshold windows there, three for the whole image: as good, not identical)
+            assert np.linalg.norm(h.centre - f.centre) < 0.4
+            assert np.linalg.norm(h.centre - _diagonal_centre(truth)) < 1.0
             continue
         err_full = np.abs(f.corners - truth).max()
         err_half = np.abs(h.corners - truth).max()
@@ -262,7 +264,7 @@ def test_markers_too_small_for_half_resolution_stay_tracked(side_px):
         result = perception(frame)
         assert [d.marker_id for d in result.detections] == [d.marker_id for d in full]
         if full:
-            assert np.abs(result.detections[0].corners - full[0].corners).max() < 1e-3
+            assert np.linalg.norm(result.detections[0].centre - full[0].centre) < 0.4
     assert result.target.outcome is Outcome.OK
     perception.reset()
     assert perception(frame).target.outcome is Outcome.OK  # full resolution again

@@ -211,8 +211,6 @@ _COARSE_WINDOW = 0.6
 #: this at the detection scale [px] is detected again at full resolution, in a crop:
 #: the refinement from the scaled corners is only as good for larger bits
 _EXACT_MODULE_PX = 3.5
-#: the one adaptive-threshold window of the full-resolution detection in crops [px]
-_CROP_THRESHOLD_WINDOW_PX = 13
 #: bits below this at full resolution [px] are not decoded there either
 _MIN_DECODABLE_MODULE_PX = 2.0
 #: around such a candidate: half the largest adaptive-threshold window, the refinement
@@ -225,19 +223,19 @@ def _detector(kind: str = "full") -> Any:
     """OpenCV's detector for full-resolution images, the ``"scaled"`` image or ``"crop"``s.
 
     The scaled detector keeps candidates down to 1 px from the border (the 3 px rule is
-    applied at full resolution) and thresholds with the windows of a full-resolution
-    detection scaled by one half (3..23 px there, 3 and 13 px here). The crop detector
-    thresholds with one window (``_CROP_THRESHOLD_WINDOW_PX``): each further window costs
-    a full identification and refinement of every marker again.
+    applied at full resolution) and thresholds with two windows, 5 and 15 px (10 and
+    30 px at full resolution; OpenCV's full-resolution default is 3, 13 and 23 px). The
+    crop detector thresholds with 13 and 23 px. A 3 px window is the expensive one: it
+    makes a contour of nearly every bit, and every contour is a candidate to identify.
     """
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     params.cornerRefinementWinSize = 4
     if kind == "scaled":
         params.minDistanceToBorder = 1
-        params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax = 3, 13
+        params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax = 5, 15
     elif kind == "crop":
-        params.adaptiveThreshWinSizeMin = params.adaptiveThreshWinSizeMax = _CROP_THRESHOLD_WINDOW_PX
+        params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax = 13, 23
     dictionary = cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARY)
     return cv2.aruco.ArucoDetector(dictionary, params)
 
@@ -387,6 +385,9 @@ def _detect_scaled(
         v1 = min(math.ceil(hi[1]) + _CROP_MARGIN_PX + 1, h)
         crop = _detect_full(gray[v0:v1, u0:u1], (u0, v0), "crop")
         crop = [(i, q) for i, q in crop if within(q) and not near_border(q)]
+        # with two threshold windows a corner may start too far for OpenCV's small window
+        refined = _refine_corners(gray, [q for _, q in crop], scale)
+        crop = [(i, q) for (i, _), q in zip(crop, refined, strict=True)]
         found += crop
         if decoded_id >= 0 and not any(i == decoded_id for i, _ in crop):
             # decoded at the scaled resolution but not in the crop: the refined corners
