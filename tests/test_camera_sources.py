@@ -321,3 +321,45 @@ def test_realsense_source_with_real_pyrealsense2(tmp_path):
         np.testing.assert_allclose(got["intrinsics"], expected["color_intrinsics"], atol=1e-6)
         assert float(got["depth_scale_m"]) == pytest.approx(float(expected["depth_units"]), rel=1e-6)
         assert np.isfinite(got["depth_m"]).mean() > 0.5
+
+
+def test_mujoco_replays_a_recorded_trajectory(scene, tmp_path):
+    from drivers.camera.recorder import BagRecorder
+
+    q0 = np.array(scene.robot.start_q_rad)
+    q = np.stack([q0 + np.array([0.04 * i, 0.0, 0.0, 0.0, 0.0, 0.08 * i]) for i in range(3)])
+    path = tmp_path / "sim.bag"
+    with (
+        MujocoSource(scene, trajectory=(np.arange(3) / 30, q), width=160, height=120) as src,
+        BagRecorder(path) as rec,
+    ):
+        originals = []
+        for frame in src.frames():
+            rec.write(frame, src.joint_positions_rad)
+            originals.append(frame)
+    with MujocoSource.from_recording(path, scene, width=160, height=120) as replay:
+        again = list(replay.frames())
+    assert len(again) == 3
+    for a, b in zip(originals, again, strict=True):
+        np.testing.assert_array_equal(a.color, b.color)
+        np.testing.assert_array_equal(a.depth_m, b.depth_m)
+    with pytest.raises(CameraError, match="no joint states"):
+        bag = tmp_path / "nojoints.bag"
+        with BagRecorder(bag) as rec:
+            rec.write(originals[0])
+        MujocoSource.from_recording(bag, scene)
+
+
+def test_ros1_bag_without_frames(tmp_path):
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    path = tmp_path / "noframes.bag"
+    with Writer(path) as writer:
+        conn = writer.add_connection("/file_version", "std_msgs/msg/UInt32", typestore=ts)
+        writer.write(
+            conn, 1, ts.serialize_ros1(ts.types["std_msgs/msg/UInt32"](data=4), "std_msgs/msg/UInt32")
+        )
+    with pytest.raises(CameraError, match="no depth or colour frames"):
+        RecordingSource(path).open()

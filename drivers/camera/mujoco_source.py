@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -72,6 +73,26 @@ class MujocoSource(CameraSource):
         self._t0 = 0.0
         self._sim: Any = None
         self._renderer: Any = None
+
+    @classmethod
+    def from_recording(cls, path: str | Path, scene: Any = "paper", **kwargs: Any) -> MujocoSource:
+        """MuJoCo replay of the joint states that :mod:`.recorder` wrote into a recording.
+
+        Times are the recording's [s since its start]; raises :class:`CameraError` when
+        the file holds no joint states.
+        """
+        from drivers.camera.recorder import JOINT_STATES_TOPIC
+        from drivers.camera.rsbag import open_recording
+
+        rec = open_recording(path)
+        try:
+            states = rec.joint_states(JOINT_STATES_TOPIC)
+        finally:
+            rec.close()
+        if not states:
+            raise CameraError(f"{path}: no joint states on {JOINT_STATES_TOPIC} to replay")
+        times = [t * 1e-9 for t, _q in states]
+        return cls(scene, trajectory=(times, [q for _t, q in states]), **kwargs)
 
     @property
     def frame_count(self) -> int | None:
