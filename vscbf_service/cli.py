@@ -76,7 +76,7 @@ def _cmd_bench_control(args: argparse.Namespace) -> int:
 
 
 #: modules that add subcommands of their own: each has ``register(subparsers)``
-_SUBCOMMAND_MODULES = ("sim.mock_robot.cli",)
+_SUBCOMMAND_MODULES = ("sim.mock_robot.cli", "drivers.camera.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:
