@@ -4,7 +4,11 @@ Markers are AprilTag 36h11 (``cv2.aruco.DICT_APRILTAG_36h11``), found with OpenC
 ``ArucoDetector`` on the grey image downscaled by ``detection_scale`` (half
 resolution by default: a quarter of the pixels to threshold and trace) and then
 refined to sub-pixel accuracy on the full-resolution grey image, with the window
-OpenCV's own refinement would use there (:func:`detect_markers`).
+OpenCV's own refinement would use there (:func:`detect_markers`). Markers with small
+bits are detected again at full resolution in a crop around them; :class:`Perception`
+detects at full resolution every ``full_detection_every`` frames and looks for the
+previous frame's markers at full resolution where the scaled detection misses them,
+so a marker too small for half resolution is found within that period and then kept.
 
 - **Feature point** (target, place): y is the marker's centre, the intersection of its
   diagonals (the projection of the square's centre, exact under perspective), and its
