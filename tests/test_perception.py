@@ -223,7 +223,7 @@ def random_homography(rng, side_px):
     return T @ P @ np.diag([s, s, 1.0]) @ R @ centre
 
 
-@pytest.mark.parametrize("side_px", [26, 40, 64, 110])
+@pytest.mark.parametrize("side_px", [26, 40, 52, 64, 110])
 def test_scaled_detection_is_as_accurate_as_a_full_resolution_one(side_px):
     # found at half resolution; corners refined at full resolution (large bits) or
     # detected again at full resolution on a crop (small bits, or a quad too fine to
@@ -237,7 +237,7 @@ def test_scaled_detection_is_as_accurate_as_a_full_resolution_one(side_px):
         if not full:
             continue
         (f,), (h,) = full, half
-        if side_px < 56:  # bits under 3.5 px at half resolution: detected again in a crop
+        if side_px < 48:  # bits under 3 px at half resolution: detected again in a crop
             # (two threshold windows there, three for the whole image: as good, not identical)
             assert np.linalg.norm(h.centre - f.centre) < 0.4
             assert np.linalg.norm(h.centre - _diagonal_centre(truth)) < 1.0

@@ -214,7 +214,10 @@ _COARSE_WINDOW = 0.6
 #: a marker (or a candidate the scaled detection rejected) whose bits are smaller than
 #: this at the detection scale [px] is detected again at full resolution, in a crop:
 #: the refinement from the scaled corners is only as good for larger bits
-_EXACT_MODULE_PX = 3.5
+_EXACT_MODULE_PX = 3.0
+#: a candidate the scaled detection rejected is decoded again at full resolution when its
+#: bits are under this at the detection scale [px] (larger ones decode there if markers)
+_RESCUE_MODULE_PX = 2.0
 #: bits below this at full resolution [px] are not decoded there either
 _MIN_DECODABLE_MODULE_PX = 2.0
 #: around such a candidate: half the largest adaptive-threshold window, the refinement
@@ -304,7 +307,8 @@ def detect_markers(
     mapped to full resolution (pixel centres: u = (u_s + 1/2)/scale − 1/2) and refined
     again on the full-resolution grey image (:func:`_refine_corners`). Markers whose
     bits are small at that scale (under ``_EXACT_MODULE_PX`` px), and candidate quads
-    the scaled detection rejected (could not decode) with such bits, are detected again
+    the scaled detection rejected (could not decode) with bits too small to decode there
+    (under ``_RESCUE_MODULE_PX`` px), are detected again
     by the full-resolution detector on a crop around them: their corners are those of
     a full-resolution detection. So are the places of ``hints`` (the markers seen in
     the previous frame) where the scaled detection did not find the same marker:
@@ -371,7 +375,7 @@ def _detect_scaled(
     fine += [
         (-1, quad, 0.0, -1)
         for quad in map(full, rejected)
-        if fine_bits(quad) and _module_px(quad) >= _MIN_DECODABLE_MODULE_PX and not near_border(quad)
+        if _MIN_DECODABLE_MODULE_PX <= _module_px(quad) < _RESCUE_MODULE_PX / scale and not near_border(quad)
     ]
     # where a marker was: it may have moved by up to half its size since
     fine += [(-1, d.corners, 0.5 * _module_px(d.corners) * _MARKER_MODULES, d.marker_id) for d in hints]
