@@ -709,6 +709,7 @@ class TelemetryPublisher:
         self._service_status: dict[str, Any] = {}
         self._last_state: dict[str, Any] | None = None
         self._commands = CommandInbox()
+        self._in_flight = 0
         self._closing = False
         self._closed = False
         self._failed = False
@@ -799,10 +800,11 @@ class TelemetryPublisher:
         return TelemetryCounters(**n)
 
     @property
-    def queued(self) -> int:
-        """Messages waiting for the worker."""
+    def pending(self) -> int:
+        """Messages queued or being sent: 0 once everything published so far is counted."""
         with self._cv:
-            return len(self._states.items) + len(self._events.items) + len(self._images.items)
+            queued = len(self._states.items) + len(self._events.items) + len(self._images.items)
+            return self._in_flight + queued
 
     # -- the control loop's side (never blocks) -------------------------------------------
 
@@ -1016,6 +1018,7 @@ class TelemetryPublisher:
                 events = self._events.take()
                 states = self._states.take()
                 images = self._images.take()
+                self._in_flight = len(events) + len(states) + len(images)
                 closing = self._closing
             for msg in events:
                 self._put(pubs["event"], json.dumps(msg, separators=(",", ":"), allow_nan=False),
@@ -1037,6 +1040,8 @@ class TelemetryPublisher:
             for jpeg, meta in images:
                 self._put(pubs["image"], jpeg, "images_published",
                           attachment=json.dumps(meta, separators=(",", ":")))
+            with self._cv:
+                self._in_flight = 0
             self._answer(session, status_q, config_q)
             if closing:
                 return
@@ -1069,8 +1074,7 @@ class TelemetryPublisher:
                 try:
                     with query:  # leaving the block finalises the query (no more replies)
                         payload = json.dumps(build(), separators=(",", ":"), allow_nan=False)
-                        query.reply(key, payload, encoding=zenoh.Encoding.APPLICATION_JSON,
-                                    congestion_control=zenoh.CongestionControl.DROP)
+                        query.reply(key, payload, encoding=zenoh.Encoding.APPLICATION_JSON)
                 except Exception as error:
                     self._log_once(f"reply on {key}", error)
                     with self._cv:
