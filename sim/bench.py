@@ -11,9 +11,10 @@ object's marker servoed to the grasp pixel y_d1.
 
 Per frame it times the physics (the steps up to the frame's time), rendering,
 perception (including the obstacles' centre depths) and control (measurements,
-core step, command), and reports medians in milliseconds, the fraction of a frame
-spent beyond rendering, and the real-time factor (simulated seconds per wall second
-of the whole loop).
+core step, command), and reports medians in milliseconds (wall clock, and process
+CPU time as ``*_cpu_ms``, which other load on a shared machine inflates less), the
+fraction of a frame spent beyond rendering, and the real-time factor (simulated
+seconds per wall second of the whole loop).
 """
 
 from __future__ import annotations
@@ -108,7 +109,9 @@ def bench_sim(
     names = {o.marker.marker_id: o.name for o in spec.obstacles}
     frame_dt = 1.0 / CAMERA_HZ
     y_d = np.asarray(y_d_px, dtype=float)
-    times: dict[str, list[float]] = {k: [] for k in ("physics", "render", "perception", "control", "frame")}
+    stages = ("physics", "render", "perception", "control", "frame")
+    times: dict[str, list[float]] = {k: [] for k in stages}  # wall clock [s]
+    cpu: dict[str, list[float]] = {k: [] for k in stages}  # process CPU time (GL threads too) [s]
     visible: list[int] = []
     refused = failed = servo_frames = target_frames = 0
     with RgbdRenderer.for_scene(model, spec) as renderer:
@@ -116,17 +119,17 @@ def bench_sim(
         t_sim0 = sim.time_s
         wall0 = time.perf_counter()
         for k in range(1, n_frames + 1):
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             # physics up to the frame's time: 500 Hz steps, 16 or 17 per 30 Hz frame
             n_steps = max(0, math.floor((t_sim0 + k * frame_dt - sim.time_s) / sim.dt + 1e-9))
             if n_steps:
                 sim.step(n_steps * sim.dt)
-            t1 = time.perf_counter()
+            c1, t1 = time.process_time(), time.perf_counter()
             frame = renderer.render(sim.data)
-            t2 = time.perf_counter()
+            c2, t2 = time.process_time(), time.perf_counter()
             result = perception(frame)
             obstacles = obstacle_measurements(frame, result, names, size_px)
-            t3 = time.perf_counter()
+            c3, t3 = time.process_time(), time.perf_counter()
             target = target_measurement(result)
             t = sim.time_s - t_sim0
             excite = t < cfg.loop.excitation_s
@@ -148,10 +151,12 @@ def bench_sim(
                 u = np.zeros(6)
                 refused += 1
             sim.speedj(u)
-            t4 = time.perf_counter()
-            for key, dt in (("physics", t1 - t0), ("render", t2 - t1), ("perception", t3 - t2),
-                            ("control", t4 - t3), ("frame", t4 - t0)):
+            c4, t4 = time.process_time(), time.perf_counter()
+            for key, dt, dc in (("physics", t1 - t0, c1 - c0), ("render", t2 - t1, c2 - c1),
+                                ("perception", t3 - t2, c3 - c2), ("control", t4 - t3, c4 - c3),
+                                ("frame", t4 - t0, c4 - c0)):
                 times[key].append(dt)
+                cpu[key].append(dc)
             visible.append(len(obstacles))
             servo_frames += servo
             target_frames += target is not None
@@ -171,6 +176,8 @@ def bench_sim(
         "frame_ms": ms("frame"),
         "beyond_render_ms": float(np.median(frame_s - render_s) * 1e3),
         "beyond_render_fraction": float(np.median((frame_s - render_s) / frame_s)),
+        # process CPU time per stage: less sensitive to other load on a shared machine
+        **{f"{k}_cpu_ms": float(np.median(cpu[k]) * 1e3) for k in stages},
         "render_p90_ms": ms("render", 90),
         "perception_p90_ms": ms("perception", 90),
         "control_p90_ms": ms("control", 90),
