@@ -90,8 +90,9 @@ class ExperimentSettings:
     #: speedj's acceleration of the leading axis [rad/s²] and its expiry time [s]
     accel_rad_s2: float = 8.0
     command_time_s: float = 0.1
-    #: where the object's top face sits in the tool frame when grasped (pads span z 0.04..0.10)
-    grasp_depth_in_tool_m: float = 0.07
+    #: where the object's top face sits in the tool frame when grasped: the pads (tool z
+    #: 0.04..0.10) hold its top 4 cm, so it does not turn in the fingers when the servo tilts
+    grasp_depth_in_tool_m: float = 0.06
     pregrasp_height_m: float = 0.06
     lift_m: float = 0.20
     #: gap between the object's bottom and the place pad when released
@@ -701,6 +702,7 @@ def run_paper_task(
         "failure": failure,
         "per_frame_median_ms": _frame_costs(st),
         "finding": _finding(st, loop.contacts),
+        **object_placement(loop),
     }
     return TaskResult(summary, record)
 
@@ -771,16 +773,70 @@ def _place(loop: ClosedLoop) -> str:
     return ""
 
 
-def _is_placed(loop: ClosedLoop) -> bool:
-    """The object rests upright on the table within the tolerance of the place marker."""
+def object_placement(loop: ClosedLoop) -> dict[str, float]:
+    """Where the object is: distance to the place marker [m], centre height [m], tilt [deg]."""
     R, p = loop.sim.body_pose("object")
     _, pad = loop.sim.body_pose("place")
-    upright = R[2, 2] > math.cos(math.radians(10))
-    resting = abs(p[2] - (loop.spec.table.top_z_m + loop.spec.object.size_m[2] / 2)) < 0.01
-    near = float(np.linalg.norm(p[:2] - pad[:2])) < loop.settings.place_tolerance_m
-    return bool(upright and resting and near)
+    return {
+        "object_to_place_m": float(np.linalg.norm(p[:2] - pad[:2])),
+        "object_height_m": float(p[2] - loop.spec.table.top_z_m),
+        "object_tilt_deg": math.degrees(math.acos(min(1.0, max(-1.0, float(R[2, 2]))))),
+    }
+
+
+def _is_placed(loop: ClosedLoop) -> bool:
+    """The object rests upright on the table (or pad) within the tolerance of the place marker."""
+    where = object_placement(loop)
+    upright = where["object_tilt_deg"] < 10.0
+    resting = abs(where["object_height_m"] - loop.spec.object.size_m[2] / 2) < 0.01
+    return bool(upright and resting and where["object_to_place_m"] < loop.settings.place_tolerance_m)
 
 
 def _rz(angle: float) -> np.ndarray:
     c, s = math.cos(angle), math.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+# --------------------------------------------------------------------------- benchmark
+
+
+def bench_closed_loop(cfg: VscbfConfig | None = None, sim_seconds: float = 10.0) -> dict[str, float]:
+    """Time the rendered closed loop (500 Hz physics, rendering, perception, control at the loop rate).
+
+    Runs the paper task's excitation and grasp servo for ``sim_seconds`` of simulated time
+    [s]; returns the realtime factor (simulated / wall time) and the per-frame medians [ms].
+    """
+    cfg = cfg if cfg is not None else preset_config("tuned")
+    spec = load_scene("paper")
+    loop = ClosedLoop(cfg, spec)
+    n = round(sim_seconds * cfg.loop.rate_hz)
+    n_excite = min(n, round(cfg.loop.excitation_s * cfg.loop.rate_hz))
+    q0 = loop.q
+    y_d = np.array(loop.settings.y_d1_px)
+    wall0 = time.perf_counter()
+    try:
+        for k in range(n):
+            if k < n_excite:
+                u_ref = excitation_command(
+                    k * loop.dt, loop.q, q0, cfg.loop.excitation_amplitude_rad, cfg.loop.excitation_s
+                )
+                loop.cycle("excite", u_reference=u_ref)
+            else:
+                loop.cycle("servo_grasp", y_d_px=y_d)
+    finally:
+        wall = time.perf_counter() - wall0
+        loop.close()
+    costs = _frame_costs(loop.stats)
+    return {
+        "sim_time_s": loop.sim.time_s,
+        "wall_time_s": wall,
+        "realtime_factor": loop.sim.time_s / wall,
+        "frames": float(loop.stats.cycles),
+        "physics_hz": 1.0 / loop.sim.dt,
+        "render_median_ms": costs["render"],
+        "perception_median_ms": costs["perception"],
+        "control_median_ms": costs["control"],
+        "physics_median_ms": costs["physics"],
+        "width_px": float(spec.camera.width_px),
+        "height_px": float(spec.camera.height_px),
+    }

@@ -1,6 +1,7 @@
 """The ``vscbf experiment`` subcommands: ``paper`` (the grasp-and-place task) and ``campaign``.
 
-:func:`register` adds the group to the ``vscbf`` parser's subparsers;
+:func:`register` adds the group to the ``vscbf`` parser's subparsers, :func:`register_bench`
+adds ``sim`` to a ``vscbf bench`` group's subparsers;
 ``python -m sim.experiment_cli ...`` runs it on its own.
 """
 
@@ -79,6 +80,26 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_sim(args: argparse.Namespace) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from sim.experiment import bench_closed_loop
+    from vscbf_service.config import load_config
+
+    cfg = load_config(args.config) if args.config else None
+    print(json.dumps(_jsonable(bench_closed_loop(cfg, args.seconds)), indent=2))
+    return 0
+
+
+def register_bench(bench_subparsers: Any) -> None:
+    """Add ``sim`` (the rendered closed loop's realtime factor and per-frame costs) to ``vscbf bench``."""
+    sim = bench_subparsers.add_parser(
+        "sim", help="the rendered closed loop: realtime factor, per-frame render/perception/control [ms]"
+    )
+    sim.add_argument("--config", help="configuration file (default config/core.toml)")
+    sim.add_argument("--seconds", type=float, default=10.0, help="simulated time [s]")
+    sim.set_defaults(func=_cmd_bench_sim)
+
+
 def register(subparsers: Any) -> None:
     """Add the ``experiment`` subcommand group (``paper``, ``campaign``) to an argparse subparsers object."""
     exp = subparsers.add_parser("experiment", help="the rendered MuJoCo experiments (issue 3)")
@@ -108,6 +129,9 @@ def register(subparsers: Any) -> None:
     camp.add_argument("--gains", choices=["tuned", "paper"], default="tuned")
     camp.add_argument("--quiet", action="store_true", help="no progress bar")
     camp.set_defaults(func=_cmd_campaign)
+
+    bench = sub.add_parser("bench", help="benchmarks of the rendered loop (same as `vscbf bench sim`)")
+    register_bench(bench.add_subparsers(dest="bench", metavar="BENCH", required=True))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
