@@ -628,8 +628,12 @@ def obstacle_observation(
         # the minimum over the full-resolution pixels of the region's cells (s x s pixels each)
         v0, v1 = r0 * s, min((r0 + rows) * s, h)
         u0, u1 = c0 * s, min((c0 + cols) * s, w)
-        full = np.repeat(np.repeat(region.cells, s, axis=0), s, axis=1)[: v1 - v0, : u1 - u0]
-        sub = depth[v0:v1, u0:u1][full]
+        block = depth[v0:v1, u0:u1]
+        if block.shape == (rows * s, cols * s):  # each cell's minimum (NaN: no valid depth), then the cells'
+            sub = np.fmin.reduce(block.reshape(rows, s, cols, s), axis=(1, 3))[region.cells]
+        else:  # cells cut by the image border
+            full = np.repeat(np.repeat(region.cells, s, axis=0), s, axis=1)[: v1 - v0, : u1 - u0]
+            sub = block[full]
     else:
         cu, cv = (float(x) for x in detection.centre)
         radius = cfg.marker_radius_scale * PLATE_TO_TAG * detection.circumradius_px + cfg.radius_margin_px
