@@ -630,7 +630,12 @@ def obstacle_observation(
         u0, u1 = c0 * s, min((c0 + cols) * s, w)
         block = depth[v0:v1, u0:u1]
         if block.shape == (rows * s, cols * s):  # each cell's minimum (NaN: no valid depth), then the cells'
-            sub = np.fmin.reduce(block.reshape(rows, s, cols, s), axis=(1, 3))[region.cells]
+            cell_min = block[::s, ::s].copy()
+            for i in range(s):
+                for j in range(s):
+                    if i or j:
+                        np.fmin(cell_min, block[i::s, j::s], out=cell_min)
+            sub = cell_min[region.cells]
         else:  # cells cut by the image border
             full = np.repeat(np.repeat(region.cells, s, axis=0), s, axis=1)[: v1 - v0, : u1 - u0]
             sub = block[full]
