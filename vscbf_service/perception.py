@@ -79,7 +79,7 @@ class PerceptionConfig:
     detection_scale: float = 0.5
     #: :class:`Perception` detects at full resolution every this many frames (0: never),
     #: to find markers too small for the scaled detection; in between it tracks them
-    full_detection_every: int = 15
+    full_detection_every: int = 10
     #: a marker corner closer than this to the image border makes it PARTLY_VISIBLE [px].
     #: A marker actually cut by the border is not detected at all (OpenCV rejects
     #: candidates within 3 px of it), so it is LOST; one that hugs the border is flagged.
