@@ -507,7 +507,7 @@ def test_queryables_answer_from_the_latest_snapshot(port):
         assert config["telemetry"]["listen"] == [f"tcp/127.0.0.1:{port}"]
         pub.set_config({"controller": {"gain": 3.0}})
         assert query_json(mon, "vscbf/ur3/config")["vscbf/ur3/config"]["config"]["controller"]["gain"] == 3.0
-        assert pub.counters.queries_answered >= 3
+        assert wait_for(lambda: pub.counters.queries_answered >= 3)  # counted just after replying
 
 
 def test_liveliness_token_appears_and_disappears_on_close(port):
@@ -627,7 +627,10 @@ def test_close_is_idempotent_and_publishing_after_close_drops(port):
     assert pub.publish_state(make_step(), CTX) is False
     assert pub.counters.states_dropped == 1
     never_started = TelemetryPublisher(TelemetryConfig())
+    never_started.publish_event("lost")
     assert never_started.close() and never_started.closed
+    assert never_started.counters.events_dropped == 1 and never_started.pending == 0
+    assert never_started.start() is never_started and never_started.pending == 0  # no restart
 
 
 def test_interpreter_exits_with_an_open_publisher_and_a_connected_monitor(port):

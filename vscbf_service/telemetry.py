@@ -748,6 +748,8 @@ class TelemetryPublisher:
             self._closing = True
             self._cv.notify_all()
             thread = self._thread
+            if thread is None:  # never started: what is queued will never be sent
+                self._drop_queued_locked()
         if thread is None or thread is threading.current_thread():
             self._closed = True
             return True
@@ -759,6 +761,11 @@ class TelemetryPublisher:
         self._closed = True
         atexit.unregister(self._close_at_exit)
         return True
+
+    def _drop_queued_locked(self) -> None:
+        for lane, key in ((self._states, "states_dropped"), (self._events, "events_dropped"),
+                          (self._images, "images_dropped")):
+            self._n[key] += len(lane.take())
 
     def _close_at_exit(self) -> None:
         self.close(min(self.cfg.close_timeout_s, 1.0))
@@ -871,7 +878,10 @@ class TelemetryPublisher:
         width_px: int | None = None,
         height_px: int | None = None,
     ) -> bool:
-        """Queue a JPEG thumbnail, at most ``image_max_hz``; False if rate-limited or dropped."""
+        """Queue a JPEG thumbnail, at most ``image_max_hz``; False if rate-limited or dropped.
+
+        The image queue holds the two newest images: a stalled worker never piles up frames.
+        """
         now = self._clock()
         with self._cv:
             if now - self._last_image_s < self._image_period_s:
@@ -950,13 +960,14 @@ class TelemetryPublisher:
     def _on_command(self, sample: zenoh.Sample) -> None:
         # Runs on a Zenoh thread: decode and queue only (no Zenoh calls, no waiting).
         command = parse_command(sample.payload.to_bytes())
+        if command is not None:
+            self._commands.push(command)  # before it is counted: a counted command can be polled
         with self._cv:
             self._n["commands_received" if command is not None else "commands_rejected"] += 1
         if command is None:
             self.publish_event("command_rejected", "not a command (pause, resume, stop)", level="warning")
-            return
-        self._commands.push(command)
-        self.publish_event("command", f"received {command.value}", data={"command": command.value})
+        else:
+            self.publish_event("command", f"received {command.value}", data={"command": command.value})
 
     def _run(self) -> None:
         import zenoh
@@ -992,9 +1003,7 @@ class TelemetryPublisher:
             log.error("telemetry for %s is off: cannot open the Zenoh session: %s", self.cfg.robot, error)
             with self._cv:
                 self._failed = True
-                for lane, key in ((self._states, "states_dropped"), (self._events, "events_dropped"),
-                                  (self._images, "images_dropped")):
-                    self._n[key] += len(lane.take())
+                self._drop_queued_locked()
             self._ready.set()
             self._shutdown(session, declared)
             return
