@@ -38,6 +38,7 @@ from vscbf_service.telemetry import (
     TelemetryConfig,
     TelemetryPublisher,
     event_message,
+    jpeg_thumbnail,
     parse_command,
     state_message,
 )
@@ -206,6 +207,22 @@ def test_event_message_fields():
     assert msg["data"] == {"v": 2.0} and msg["level"] == "error"
     with pytest.raises(ValueError, match="level"):
         event_message("x", level="loud")  # type: ignore[arg-type]
+
+
+def test_jpeg_thumbnail():
+    import cv2
+
+    frame = np.zeros((480, 640, 3), np.uint8)
+    cv2.circle(frame, (320, 240), 40, (0, 0, 255), -1)
+    jpeg = jpeg_thumbnail(frame, width_px=320)
+    assert jpeg[:2] == b"\xff\xd8"
+    thumb = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    assert thumb.shape == (240, 320, 3)
+    assert thumb[120, 160, 2] > 200 and thumb[10, 10].max() < 30
+    small = cv2.imdecode(np.frombuffer(jpeg_thumbnail(frame[:100, :200, 0]), np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert small.shape == (100, 200)  # never scaled up
+    with pytest.raises(ValueError, match="uint8"):
+        jpeg_thumbnail(np.zeros((4, 4), np.float32))
 
 
 @pytest.mark.parametrize(

@@ -91,6 +91,7 @@ __all__ = [
     "TelemetryCounters",
     "TelemetryPublisher",
     "event_message",
+    "jpeg_thumbnail",
     "parse_command",
     "state_message",
 ]
@@ -345,8 +346,7 @@ class TelemetryConfig:
 
         - ``vscbf-egress``: everything the service sends within ``vscbf/<robot>/**``;
         - ``vscbf-monitor-ingress``: any peer may subscribe (also to liveliness) and query
-          within ``vscbf/<robot>/**`` (a subscription to a wider expression such as
-          ``vscbf/**`` is refused: ACL matches only expressions inside the rule's);
+          within ``vscbf/<robot>/**``;
         - ``vscbf-command-ingress``: ``put`` on ``vscbf/<robot>/cmd``, only for the subject
           ``vscbf-command-peers``, the Zenoh IDs in ``allowed_command_peers``.
 
@@ -542,6 +542,25 @@ def event_message(
         "message": str(message),
         "data": _jsonable(dict(data or {})),
     }
+
+
+def jpeg_thumbnail(image: np.ndarray, *, width_px: int = 320, quality: int = 70) -> bytes:
+    """``image`` (H x W x 3 BGR or H x W grey, uint8) as a JPEG at most ``width_px`` wide [px].
+
+    For the image stream: draw the overlays on the full frame, then call this only when
+    :meth:`TelemetryPublisher.image_due` says so (encoding costs milliseconds).
+    """
+    import cv2
+
+    if image.ndim not in (2, 3) or image.dtype != np.uint8:
+        raise ValueError(f"expected an H x W (x 3) uint8 image, got {image.dtype} {image.shape}")
+    h, w = image.shape[:2]
+    if w > width_px:
+        image = cv2.resize(image, (width_px, max(1, round(h * width_px / w))), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:  # pragma: no cover - OpenCV encodes any uint8 image
+        raise ValueError("JPEG encoding failed")
+    return bytes(buf.tobytes())
 
 
 class CycleContext(NamedTuple):
