@@ -284,6 +284,22 @@ def test_config_from_mapping():
     assert cfg == TelemetryConfig.from_mapping(cfg.as_dict())
 
 
+def test_config_from_a_toml_table():
+    import tomllib
+
+    doc = tomllib.loads(textwrap.dedent("""
+        [telemetry]
+        robot = "ur3"
+        listen = ["tcp/127.0.0.1:7447"]
+        connect = []
+        commands_enabled = true
+        allowed_command_peers = ["d45b0a1d"]
+    """))
+    cfg = TelemetryConfig.from_mapping(doc["telemetry"], file="service.toml")
+    assert cfg.commands_enabled and cfg.allowed_command_peers == ("d45b0a1d",)
+    assert cfg.zenoh_config_dict()["access_control"]["subjects"][1]["zids"] == ["d45b0a1d"]
+
+
 @pytest.mark.parametrize(
     ("data", "key", "words"),
     [
