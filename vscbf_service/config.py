@@ -30,6 +30,7 @@ from typing import Any, Literal
 import numpy as np
 
 from vscbf_service.errors import ConfigError
+from vscbf_service.telemetry import TelemetryConfig
 
 Vector = tuple[float, ...]
 Interval = tuple[float, float]
@@ -346,6 +347,7 @@ class VscbfConfig:
     filter: FilterConfig = field(default_factory=FilterConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
     rtde: RtdeConfig = field(default_factory=RtdeConfig)
+    telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
 
 
 # --------------------------------------------------------------------------- loading
@@ -404,6 +406,8 @@ def _number(value: Any, key: str, ctx: _Context) -> float:
 
 
 def _convert(hint: Any, f: dataclasses.Field[Any], value: Any, key: str, ctx: _Context) -> Any:
+    if hint is TelemetryConfig:  # validates itself (lists of endpoints and peers)
+        return TelemetryConfig.from_mapping(value, file=ctx.file, section=key)
     if dataclasses.is_dataclass(hint):
         return _build(typing.cast(type, hint), value, key, ctx)
     if typing.get_origin(hint) is Literal:
