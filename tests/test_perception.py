@@ -289,3 +289,26 @@ def test_detection_scale_is_validated():
         PerceptionConfig(detection_scale=0.0)
     with pytest.raises(ValueError):
         PerceptionConfig(detection_scale=1.5)
+
+
+def tilted_table_frame():
+    v, u = np.mgrid[0:480, 0:640].astype(np.float32)
+    table = 1.0 / (2.0 + 0.0004 * u + 0.0002 * v)
+    depth = table.astype(np.float32).copy()
+    box = (u > 260) & (u < 400) & (v > 180) & (v < 300)
+    depth[box] = (table[box] - 0.10).astype(np.float32)
+    depth[::7, ::5] = np.nan
+    return synthetic({4: (300, 210)}, depth)
+
+
+def test_tracked_support_plane_is_the_ransac_plane():
+    frame = tilted_table_frame()
+    plane = fit_support_plane(frame)
+    # the previous frame's plane, a few millimetres off (the camera moved)
+    moved = plane._replace(c=plane.c * 1.01)
+    tracked = fit_support_plane(frame, previous=moved)
+    assert tracked.inlier_fraction == pytest.approx(plane.inlier_fraction, abs=1e-9)
+    assert tracked.a == pytest.approx(plane.a, rel=1e-6) and tracked.c == pytest.approx(plane.c, rel=1e-6)
+    # a previous plane that is not the table any more: RANSAC finds the table again
+    wrong = plane._replace(c=plane.c * 2.0)
+    assert fit_support_plane(frame, previous=wrong) == plane

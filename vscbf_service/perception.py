@@ -459,6 +459,10 @@ def _median(values: np.ndarray) -> float:
 
 #: the support plane's hypotheses are scored on about this many grid pixels
 _RANSAC_SCORING_POINTS = 512
+#: tracking the plane: inliers of the previous plane within this many tolerances, and
+#: the largest drop of the inlier share that keeps the tracked plane
+_TRACK_TOLERANCE_SCALE = 3.0
+_TRACK_MAX_DROP = 0.05
 
 
 @lru_cache(maxsize=8)
@@ -469,8 +473,15 @@ def _ransac_draws(iterations: int) -> np.ndarray:
     return draws
 
 
-def fit_support_plane(frame: Frame, config: PerceptionConfig | None = None) -> InverseDepthPlane | None:
+def fit_support_plane(
+    frame: Frame, config: PerceptionConfig | None = None, previous: InverseDepthPlane | None = None
+) -> InverseDepthPlane | None:
     """Find the dominant plane (the table) in inverse depth, by RANSAC on a pixel grid, or None.
+
+    With ``previous`` (the plane of the previous frame) the plane is first tracked: refit
+    on the grid pixels within ``_TRACK_TOLERANCE_SCALE`` tolerances of the previous plane
+    (the camera moved), and kept when it holds at least the previous inlier share less
+    ``_TRACK_MAX_DROP``; otherwise RANSAC runs as without it.
 
     Deterministic (fixed draws). None when no plane holds ``plane_min_inlier_fraction``
     of the valid grid pixels. A grid pixel of depth z is an inlier of the plane w (the
@@ -495,6 +506,26 @@ def fit_support_plane(frame: Frame, config: PerceptionConfig | None = None) -> I
     w = 1.0 / z
     A_near = A * (z - cfg.plane_tolerance_m)[:, None]
     A_far = A * (z + cfg.plane_tolerance_m)[:, None]
+
+    def refit(mask: np.ndarray) -> InverseDepthPlane | None:
+        # least squares in inverse depth on the inliers, then the refined plane's inliers
+        sel = A[mask]
+        sol = np.linalg.solve(sel.T @ sel, sel.T @ w[mask])
+        fraction = np.count_nonzero((A_near @ sol < 1.0) & (A_far @ sol > 1.0)) / n
+        if fraction < cfg.plane_min_inlier_fraction:
+            return None
+        return InverseDepthPlane(float(sol[0] * su), float(sol[1] * sv), float(sol[2]), float(fraction))
+
+    if previous is not None:
+        prev_w = A @ np.array([previous.a / su, previous.b / sv, previous.c])
+        wide = _TRACK_TOLERANCE_SCALE * cfg.plane_tolerance_m
+        near = np.abs(1.0 - prev_w * z) < wide * prev_w  # |1/w − z| < wide, w > 0
+        if np.count_nonzero(near) >= 16:
+            sel = A[near]
+            sol = np.linalg.solve(sel.T @ sel, sel.T @ w[near])
+            tracked = refit((A_near @ sol < 1.0) & (A_far @ sol > 1.0))  # on the plain inliers
+            if tracked is not None and tracked.inlier_fraction >= previous.inlier_fraction - _TRACK_MAX_DROP:
+                return tracked
     picks = (_ransac_draws(cfg.plane_iterations) * n).astype(np.intp)  # (k, 3)
     M = A[picks]  # (k, 3, 3)
     ok = np.abs(np.linalg.det(M)) > 1e-12  # three distinct, non-collinear grid pixels
@@ -505,14 +536,7 @@ def fit_support_plane(frame: Frame, config: PerceptionConfig | None = None) -> I
     sub = slice(None, None, max(1, n // _RANSAC_SCORING_POINTS))
     score = ((A_near[sub] @ coeffs < 1.0) & (A_far[sub] @ coeffs > 1.0)).sum(axis=0)
     best = coeffs[:, int(np.argmax(score))]
-    mask = (A_near @ best < 1.0) & (A_far @ best > 1.0)
-    # refit on the inliers (least squares in inverse depth), then take the refined plane's inliers
-    sel = A[mask]
-    sol = np.linalg.solve(sel.T @ sel, sel.T @ w[mask])
-    fraction = np.count_nonzero((A_near @ sol < 1.0) & (A_far @ sol > 1.0)) / n
-    if fraction < cfg.plane_min_inlier_fraction:
-        return None
-    return InverseDepthPlane(float(sol[0] * su), float(sol[1] * sv), float(sol[2]), float(fraction))
+    return refit((A_near @ best < 1.0) & (A_far @ best > 1.0))
 
 
 def foreground_mask(
@@ -685,7 +709,9 @@ class Perception:
     ``config.full_detection_every`` frames (the first included); in between, the
     markers of the previous frame are looked for at full resolution where the scaled
     detection misses them (:func:`detect_markers`' ``hints``), so a marker too small
-    for the scaled detection stays tracked once seen. Call :meth:`reset` between
+    for the scaled detection stays tracked once seen. The support plane is tracked
+    from the previous frame's (:func:`fit_support_plane`), by RANSAC on those
+    full-resolution frames and whenever tracking fails. Call :meth:`reset` between
     unrelated frame sequences.
     """
 
@@ -708,12 +734,14 @@ class Perception:
         self.config = config or PerceptionConfig()
         self._frames = 0
         self._hints: list[MarkerDetection] = []
+        self._plane: InverseDepthPlane | None = None
 
     def __call__(self, frame: Frame) -> PerceptionResult:
         """Detect, measure and classify every configured marker in ``frame``."""
         cfg = self.config
         every = cfg.full_detection_every
-        scale = 1.0 if every > 0 and self._frames % every == 0 else cfg.detection_scale
+        fresh = every > 0 and self._frames % every == 0  # full resolution, plane by RANSAC
+        scale = 1.0 if fresh else cfg.detection_scale
         self._frames += 1
         detections = detect_markers(frame, cfg.border_px, scale, self._hints)
         self._hints = detections
@@ -721,9 +749,10 @@ class Perception:
         plane: InverseDepthPlane | None = None
         foreground: np.ndarray | None = None
         if any(i in by_id for i in self.obstacle_ids):
-            plane = fit_support_plane(frame, cfg)
+            plane = fit_support_plane(frame, cfg, None if fresh else self._plane)
             if plane is not None:
                 foreground = foreground_mask(frame, plane, cfg)
+        self._plane = plane
         obstacles = []
         for marker_id in self.obstacle_ids:
             det = by_id.get(marker_id)
@@ -750,6 +779,7 @@ class Perception:
         """Forget the previous frames: the next frame is detected at full resolution."""
         self._frames = 0
         self._hints = []
+        self._plane = None
 
     def _point(self, frame: Frame, by_id: dict[int, MarkerDetection], marker_id: int) -> PointResult:
         det = by_id.get(marker_id)
