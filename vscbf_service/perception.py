@@ -106,6 +106,8 @@ class PerceptionConfig:
     def __post_init__(self) -> None:
         if not (0.0 < self.detection_scale <= 1.0):
             raise ValueError(f"detection_scale must be in (0, 1], got {self.detection_scale}")
+        if self.full_detection_every < 0:
+            raise ValueError(f"full_detection_every must be >= 0, got {self.full_detection_every}")
         if self.segmentation_stride < 1 or self.plane_stride < 1 or self.plane_iterations < 1:
             raise ValueError("segmentation_stride, plane_stride and plane_iterations must be >= 1")
 
@@ -260,8 +262,8 @@ def _refine_corners(gray: np.ndarray, quads: list[np.ndarray], coarse_scale: flo
     ``min(cornerRefinementWinSize, max(1, round(relativeCornerRefinmentWinSize x module)))``:
     small markers get small windows that see no inner bit corner. Such a window may
     not reach the corner from a coarse corner a pixel or two off along an edge, so a
-    first pass uses a window of up to ``coarse_window`` x the module (still short of
-    the inner bits one module away) or the coarse pixel's reach, whichever is larger.
+    first pass uses the smaller of ``_COARSE_WINDOW`` modules (short of the inner bits
+    one module away) and two coarse pixels, when that is larger than the final window.
     """
     params = _detector().getDetectorParameters()
     criteria = (
