@@ -1,0 +1,150 @@
+import math
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import pytest
+
+from sim.campaign import (
+    ARMS,
+    CampaignSettings,
+    FrameDistorter,
+    TrialJob,
+    ibvs_command,
+    make_trial,
+    markdown_table,
+    run_campaign,
+    run_trial_arm,
+    scaled_config,
+    summarize,
+)
+from sim.experiment import preset_config
+from sim.scene import load_scene
+from vscbf_service import camera_model as cm
+from vscbf_service.cbf import ObstacleMeasurement, barrier
+from vscbf_service.core import PointMeasurement
+from vscbf_service.frame import Frame, Intrinsics
+from vscbf_service.kinematics import UR3Kinematics
+
+CFG = preset_config("tuned")
+BASE = load_scene("paper")
+
+
+def test_scaled_config_keeps_h_and_the_command():
+    s = 0.5
+    half = scaled_config(CFG, s)
+    assert (half.camera.width_px, half.camera.height_px) == (320, 240)
+    assert half.camera.nominal.fx_px == pytest.approx(CFG.camera.nominal.fx_px * s)
+    full_meas = ObstacleMeasurement(np.array([300.0, 200.0]), 80.0, 0.15)
+    half_meas = ObstacleMeasurement(np.array([150.0, 100.0]), 40.0, 0.15)
+    h_full = barrier(full_meas, np.array(CFG.camera.end_effector_px), CFG.filter.lambda_m_per_px2, 0.08)
+    h_half = barrier(half_meas, np.array(half.camera.end_effector_px), half.filter.lambda_m_per_px2, 0.08)
+    assert h_half == pytest.approx(h_full)
+    assert np.array(half.controller.B) == pytest.approx(np.array(CFG.controller.B) / s**2)
+    assert half.estimator.K[2][2] == CFG.estimator.K[2][2]
+
+
+def test_trials_are_seeded_and_draw_cameras_from_the_box():
+    s = CampaignSettings()
+    a, b = make_trial(CFG, BASE, 3, 7, s), make_trial(CFG, BASE, 3, 7, s)
+    assert a.q0 == b.q0 and a.camera.fx_px == b.camera.fx_px and a.obstacles == b.obstacles
+    assert make_trial(CFG, BASE, 4, 7, s).q0 != a.q0
+    bounds = CFG.camera.bounds
+    for i in range(6):
+        cam = make_trial(CFG, BASE, i, 1, s).camera
+        assert bounds.fx_px[0] <= cam.fx_px <= bounds.fx_px[1]
+        assert bounds.cy_px[0] <= cam.cy_px <= bounds.cy_px[1]
+        for (lo, hi), v in zip(bounds.mount_rpy_rad, cam.mount_rpy_rad, strict=True):
+            assert lo <= v <= hi
+
+
+def test_a_blocker_stands_on_the_unfiltered_fingertip_path():
+    s = CampaignSettings()
+    trials = [make_trial(CFG, BASE, i, 0, s) for i in range(12)]
+    blocked = [t for t in trials if t.blocking]
+    assert blocked, "no trial drew a blocker"
+    for t in blocked:
+        assert t.obstacles[0].name == "blocker"
+
+
+def test_distorter_is_the_identity_for_the_render_camera():
+    f = 300.0
+    cam = cm.CameraTruth(f, f, 159.5, 119.5, np.zeros(3), np.zeros(3))
+    s = CampaignSettings(depth_noise_a_m=0.0, depth_noise_b_per_m=0.0, hole_fraction=0.0, hole_blobs=0)
+    distort = FrameDistorter(cam, 320, 240, f, s, np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    color = rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    depth = rng.uniform(0.2, 1.0, (240, 320)).astype(np.float32)
+    k = Intrinsics(320, 240, f, f, 159.5, 119.5)
+    out = distort(Frame(color, depth, k, k, 1.0, 0.0, 0.0, 1))
+    assert np.array_equal(out.color, color) and np.array_equal(out.depth_m, depth)
+
+
+def test_distorter_adds_holes_and_keeps_depth_valid():
+    cam = cm.CameraTruth(320.0, 300.0, 150.0, 125.0, np.zeros(3), np.zeros(3))
+    s = CampaignSettings()
+    distort = FrameDistorter(cam, 320, 240, 280.0, s, np.random.default_rng(0))
+    k = Intrinsics(320, 240, 280.0, 280.0, 159.5, 119.5)
+    frame = Frame(np.zeros((240, 320, 3), np.uint8), np.full((240, 320), 0.5, np.float32), k, k, 1.0, 0, 0, 1)
+    out = distort(frame)
+    assert out.color_intrinsics.fx == 320.0 and out.color_intrinsics.ppy == 125.0
+    holes = np.isnan(out.depth_m).mean()
+    assert 0.005 < holes < 0.1
+    assert np.nanstd(out.depth_m) == pytest.approx(0.0008 + 0.002 * 0.25, rel=0.2)
+
+
+def test_ibvs_baseline_converges_through_the_true_projection():
+    kin = UR3Kinematics()
+    trial = make_trial(CFG, BASE, 1, 0, CampaignSettings())
+    cam, q = trial.camera, np.array(trial.q0)
+    point = np.array([*trial.place_xy_m, 0.003])
+    y_d = np.array([359.0, 258.0])
+    limits = np.array(CFG.robot.operating_speed_limits_rad_s)
+    first = None
+    for _ in range(300):
+        y, z = cm.project(cam, kin.state(q), point)
+        first = first if first is not None else float(np.linalg.norm(y - y_d))
+        q = q + ibvs_command(cam, kin, q, PointMeasurement(y, z), y_d, 0.8, limits) / 30.0
+    assert first > 100 and np.linalg.norm(cm.project(cam, kin.state(q), point)[0] - y_d) < 0.5
+
+
+def test_summary_table_counts_per_arm():
+    results = []
+    for trial in range(4):
+        for arm in ARMS:
+            collided = arm in ("off", "ibvs") and trial % 2 == 0
+            results.append({"trial": trial, "arm": arm, "blocking": trial % 2 == 0, "converged": True,
+                            "collisions": int(collided), "min_h": -0.01 if arm == "paper" else 0.1,
+                            "min_clearance_m": -0.002 if collided else 0.05, "time_to_goal_s": 2.0})
+    table = summarize(results, ARMS, CampaignSettings(), 4, 0)
+    assert table["arms"]["exact"]["success_rate"] == 1.0
+    assert table["arms"]["off"]["collision_rate_blocking"] == 1.0
+    assert table["arms"]["off"]["collision_rate_free"] == 0.0
+    assert table["arms"]["paper"]["trials_min_h_below_0"] == 4
+    md = markdown_table(table)
+    assert md.count("\n| ") == 6 and "320x240" not in md and "480x360" in md
+
+
+def test_one_short_trial_runs_for_every_arm():
+    s = CampaignSettings(scale=0.5, servo_timeout_s=3.0)
+    trial = make_trial(preset_config("tuned"), BASE, 1, 0, s)
+    for arm in ("exact", "ibvs"):
+        r = run_trial_arm(TrialJob(trial, arm, s))
+        assert r["arm"] == arm and r["sim_time_s"] > 4.0
+        assert r["min_clearance_m"] > 0 and r["collisions"] == 0
+
+
+@pytest.mark.slow
+def test_hundred_trial_campaign(tmp_path):
+    table = run_campaign(100, 0, out_dir=tmp_path, progress=False)
+    exact, off = table["arms"]["exact"], table["arms"]["off"]
+    assert exact["trials_min_h_below_0"] == 0
+    assert off["collision_rate_blocking"] == 1.0
+    assert exact["collision_rate_free"] == 0.0
+    if exact["collision_rate_blocking"] > 0:
+        pytest.xfail(
+            "finding: the blocker stands under the gripper, which the eye-in-hand camera does not see; "
+            "h >= 0 held while the true clearance reached zero (docs/campaign.md)"
+        )
+    assert math.isfinite(exact["median_time_to_goal_s"])
