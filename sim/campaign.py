@@ -67,7 +67,7 @@ class CampaignSettings:
     """What the campaign draws and how it runs (lengths [m], angles [rad], pixels at full resolution)."""
 
     scale: float = 0.75
-    servo_timeout_s: float = 12.0
+    servo_timeout_s: float = 8.0
     #: converged when ‖Δy‖ < goal_px (full-resolution pixels) for hold_s [s]
     goal_px: float = 1.0
     hold_s: float = 0.5
@@ -459,21 +459,25 @@ def _worker_init() -> None:
 
 @dataclass(frozen=True)
 class TrialJob:
-    """One run: a trial, an arm, the settings, the gain preset, and where to record (or None)."""
+    """One run: a trial, an arm, the settings, the configuration (full resolution), where to record.
+
+    The configuration travels with the job (loaded once by the caller), so that a worker
+    never re-reads a file that may change while a campaign runs.
+    """
 
     trial: Trial
     arm: str
     settings: CampaignSettings
-    preset: str = "tuned"
+    config: VscbfConfig
     record_dir: Path | None = None
 
 
 def run_trial_arm(job: TrialJob) -> dict[str, Any]:
     """Run one trial for one arm; returns its JSON-ready result."""
-    from sim.experiment import RECORD_FILE, ClosedLoop, ExperimentSettings, preset_config, with_mode
+    from sim.experiment import RECORD_FILE, ClosedLoop, ExperimentSettings, with_mode
 
-    trial, arm, s, preset = job.trial, job.arm, job.settings, job.preset
-    full = campaign_config(preset_config(preset), s)
+    trial, arm, s = job.trial, job.arm, job.settings
+    full = campaign_config(job.config, s)
     cfg = scaled_config(with_mode(full, "off" if arm == "ibvs" else arm), s.scale)
     camera = _scaled_camera(trial.camera, s.scale)
     size = (cfg.camera.width_px, cfg.camera.height_px)
@@ -542,7 +546,7 @@ def run_campaign(
     cfg = preset_config(preset)
     base = load_scene("paper")
     trial_list = [make_trial(cfg, base, i, seed, s) for i in range(trials)]
-    work = [TrialJob(t, arm, s, preset) for t in trial_list for arm in arms]
+    work = [TrialJob(t, arm, s, cfg) for t in trial_list for arm in arms]
     jobs = jobs or min(2, os.cpu_count() or 1)
     results: list[dict[str, Any]] = []
     t0 = time.perf_counter()

@@ -130,7 +130,7 @@ def test_one_short_trial_runs_for_every_arm():
     s = CampaignSettings(scale=0.5, servo_timeout_s=3.0)
     trial = make_trial(preset_config("tuned"), BASE, 1, 0, s)
     for arm in ("exact", "ibvs"):
-        r = run_trial_arm(TrialJob(trial, arm, s))
+        r = run_trial_arm(TrialJob(trial, arm, s, CFG))
         assert r["arm"] == arm and r["sim_time_s"] > 4.0
         assert r["min_clearance_m"] > 0 and r["collisions"] == 0
 
