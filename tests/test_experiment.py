@@ -124,3 +124,12 @@ def test_experiment_paper_command_writes_summary_record_and_plots(tmp_path):
                 "sim_time_s", "wall_time_s", "mode"):
         assert key in summary
     assert (tmp_path / "record.jsonl").is_file() and (tmp_path / "h.png").is_file()
+
+
+def test_bench_reports_the_realtime_factor_and_per_frame_costs():
+    from sim.experiment import bench_closed_loop
+
+    result = bench_closed_loop(sim_seconds=0.3)
+    for key in ("realtime_factor", "render_median_ms", "perception_median_ms", "control_median_ms"):
+        assert result[key] > 0
+    assert result["frames"] == 9 and result["physics_hz"] == 500.0
