@@ -73,7 +73,7 @@ def paper_data():
         (lambda d: d["camera"].update(fy_px="615"), "camera.fy_px"),
         (lambda d: d["camera"].update(colour=True), "camera.colour"),
         (lambda d: d["obstacles"][1].update(shape="cone"), "obstacles[1].shape"),
-        (lambda d: d["obstacles"][0].update(size_m=[0.1, 0.1]), "obstacles[0].size_m"),
+        (lambda d: d["obstacles"][0].update(size_m=[0.1]), "obstacles[0].size_m"),
         (lambda d: d["obstacles"][2].update(marker_id=1), "obstacles[2].marker_id"),
         (lambda d: d["robot"]["start_q_rad"].__setitem__(2, 4.0), "robot.start_q_rad[2]"),
         (lambda d: d["camera"].update(depth_range_m=[2.0, 1.0]), "camera.depth_range_m"),
@@ -177,6 +177,10 @@ def test_clearance_is_mj_geom_distance(scene, model, kin):
     x, y = obstacle.xy_m
     # tool0 8 cm above the obstacle's top face, pointing down: the finger pads end 2 cm above it
     sim.reset(ik_down(kin, [x, y, obstacle.height_m + 0.12]))
+    # fingers closed, so that they stand over the obstacle's top face whatever its width
+    sim.set_gripper(0.0)
+    for _ in range(100):
+        sim.step(0.002)
     clearance = ClearanceMonitor(model, scene)(sim.data)
     assert clearance.per_obstacle_m[0] == pytest.approx(0.02, abs=2e-3)
     assert clearance.min_m == pytest.approx(min(clearance.per_obstacle_m))
