@@ -60,6 +60,16 @@ ARMS = ("exact", "paper", "off", "ibvs")
 OBJECT_PARKED_XY_M = (0.5, 0.2)
 #: fingertip centre in the tool0 frame [m] (the finger pads end 0.10 m along tool z)
 FINGERTIP_IN_TOOL_M = np.array([0.0, 0.0, 0.10])
+#: points of the robot's end in the tool0 frame [m]: the finger pads' corners (x ±0.045..0.053,
+#: y ±0.012, z 0.04..0.10), the palm's (x ±0.055, y ±0.016, z 0..0.04), the camera housing's
+_END_POINTS_IN_TOOL_M = np.array(
+    [[sx * x, sy * y, z] for sx in (-1, 1) for sy in (-1, 1)
+     for x, y, z in ((0.053, 0.012, 0.10), (0.045, 0.012, 0.10), (0.053, 0.012, 0.04),
+                     (0.055, 0.016, 0.04), (0.055, 0.016, 0.0))]
+    + [[0.0, 0.0, 0.10], [0.0, 0.0, 0.04]]
+    + [[sx * 0.045, -0.074 + sy * 0.0125, 0.024 - 0.0135 + sz * 0.0125]
+       for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
+)
 
 
 @dataclass(frozen=True)
@@ -237,7 +247,7 @@ def make_trial(cfg: VscbfConfig, base: SceneSpec, index: int, seed: int, setting
 class _Path:
     fingertips_m: np.ndarray  # (N, 3) during the servo phase
     cameras_m: np.ndarray  # (N, 3) during the whole run
-    early_tips_m: np.ndarray  # (M, 3) during the excitation
+    early_tips_m: np.ndarray  # (M, 3) points of the robot's end during the excitation and at the start
 
 
 def _predicted_path(
@@ -250,11 +260,10 @@ def _predicted_path(
     for q, phase in zip(run.q, run.phase, strict=True):
         R, p = kin.flange_pose(q)
         cams.append(R @ camera.mount_xyz_m + p)
-        tip = R @ FINGERTIP_IN_TOOL_M + p
         if phase == "servo":
-            tips.append(tip)
+            tips.append(R @ FINGERTIP_IN_TOOL_M + p)
         else:
-            early.append(tip)
+            early.extend(_END_POINTS_IN_TOOL_M @ R.T + p)
     return _Path(np.array(tips).reshape(-1, 3), np.array(cams).reshape(-1, 3), np.array(early).reshape(-1, 3))
 
 
@@ -274,7 +283,7 @@ def _blocker(
     if arc[-1] < 0.03:
         return None
     for _ in range(30):
-        k = int(np.searchsorted(arc, rng.uniform(0.35, 0.75) * arc[-1]))
+        k = int(np.searchsorted(arc, rng.uniform(0.5, 0.95) * arc[-1]))
         tip = tips[min(k, len(tips) - 1)]
         radius = float(rng.uniform(*s.blocker_radius_m))
         if any(np.linalg.norm(tip[:2] - c) < radius + 0.045 for c in keep_clear):
@@ -282,8 +291,8 @@ def _blocker(
         height = float(tip[2] - base.table.top_z_m + rng.uniform(*s.blocker_penetration_m))
         if not 0.03 < height < 0.45:
             continue
-        near = np.linalg.norm(path.early_tips_m[:, :2] - tip[:2], axis=1) < radius + 0.01
-        if np.any(near & (path.early_tips_m[:, 2] < base.table.top_z_m + height + 0.01)):
+        near = np.linalg.norm(path.early_tips_m[:, :2] - tip[:2], axis=1) < radius + 0.005
+        if np.any(near & (path.early_tips_m[:, 2] < base.table.top_z_m + height + 0.005)):
             continue
         return ObstacleSpec(
             "blocker", "cylinder", MarkerSpec(2, 0.8 * radius * math.sqrt(2) * 0.8),
