@@ -16,7 +16,7 @@ def test_help_lists_the_subcommands(capsys):
         main(["--help"])
     assert info.value.code == 0
     out = capsys.readouterr().out
-    for name in ("demo", "bench", "mock-robot", "record", "replay"):
+    for name in ("demo", "bench", "experiment", "mock-robot", "record", "replay"):
         assert name in out
 
 

@@ -76,7 +76,7 @@ def _cmd_bench_control(args: argparse.Namespace) -> int:
 
 
 #: modules that add subcommands of their own: each has ``register(subparsers)``
-_SUBCOMMAND_MODULES = ("sim.mock_robot.cli", "drivers.camera.cli")
+_SUBCOMMAND_MODULES = ("sim.experiment_cli", "sim.mock_robot.cli", "drivers.camera.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -111,6 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--cycles", type=int, default=10_000)
     ctl.add_argument("--seed", type=int, default=0)
     ctl.set_defaults(func=_cmd_bench_control)
+    importlib.import_module("sim.experiment_cli").register_bench(bench_sub)
 
     for name in _SUBCOMMAND_MODULES:
         importlib.import_module(name).register(sub)
