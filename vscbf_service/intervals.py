@@ -7,6 +7,7 @@ must lie in the box.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -37,12 +38,12 @@ class IntervalArray:
         """The interval [lo, hi]."""
         return IntervalArray(np.asarray(lo, dtype=float), np.asarray(hi, dtype=float))
 
-    @property
+    @functools.cached_property
     def mid3(self) -> np.ndarray:
         """Midpoint of a 39-vector box as 3x13 (one row per projection row)."""
         return (0.5 * (self.lo + self.hi)).reshape(3, -1)
 
-    @property
+    @functools.cached_property
     def half3(self) -> np.ndarray:
         """Half-width of a 39-vector box as 3x13."""
         return (0.5 * (self.hi - self.lo)).reshape(3, -1)
