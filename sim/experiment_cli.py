@@ -16,8 +16,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from vscbf_service.errors import VscbfError
-
 
 def _jsonable(x: Any) -> Any:
     if isinstance(x, float) and not math.isfinite(x):
@@ -135,15 +133,10 @@ def register(subparsers: Any) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m sim.experiment_cli paper|campaign ...``."""
-    parser = argparse.ArgumentParser(prog="vscbf")
-    register(parser.add_subparsers(dest="command", metavar="COMMAND", required=True))
-    args = parser.parse_args(["experiment", *(argv if argv is not None else sys.argv[1:])])
-    try:
-        return int(args.func(args))
-    except VscbfError as error:
-        print(f"vscbf: error: {error}", file=sys.stderr)
-        return 2
+    """``python -m sim.experiment_cli paper|campaign ...``: ``vscbf experiment ...``."""
+    from vscbf_service.cli import main as vscbf_main
+
+    return vscbf_main(["experiment", *(argv if argv is not None else sys.argv[1:])])
 
 
 if __name__ == "__main__":
