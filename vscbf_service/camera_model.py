@@ -24,6 +24,7 @@ All functions are pure: arrays in, arrays out.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -183,6 +184,7 @@ def project(
     return (camera.K @ p)[:2] / z, z
 
 
+@functools.lru_cache(maxsize=8)
 def mount_rotation_box(bounds: CameraBoundsConfig) -> IntervalArray:
     """Interval enclosure of R_fc = Rz(yaw) Ry(pitch) Rx(roll) over the mounting's angle box."""
     rot = [(interval_cos(lo, hi), interval_sin(lo, hi)) for lo, hi in bounds.mount_rpy_rad]
@@ -201,11 +203,9 @@ def mount_rotation_box(bounds: CameraBoundsConfig) -> IntervalArray:
     return (elementary(2) @ elementary(1) @ elementary(0)).intersect(-1.0, 1.0)
 
 
-def theta_box(bounds: CameraBoundsConfig, point_box_m: Intervals) -> IntervalArray:
-    """The box [θ_lo, θ_hi] that contains θ for every camera and point in the bounds.
-
-    Interval arithmetic through the same formulas as :func:`theta_from_physical`.
-    """
+@functools.lru_cache(maxsize=8)
+def _projection_box(bounds: CameraBoundsConfig) -> tuple[IntervalArray, IntervalArray]:
+    """Interval enclosures of Ω = K R_c and χ = K t_c over the camera box (cached)."""
     R_c = mount_rotation_box(bounds).transpose()
     p_fc = IntervalArray.of(*np.array(bounds.mount_xyz_m).T)
     t_c = -(R_c @ p_fc)
@@ -213,8 +213,15 @@ def theta_box(bounds: CameraBoundsConfig, point_box_m: Intervals) -> IntervalArr
         np.array([[bounds.fx_px[0], 0, bounds.cx_px[0]], [0, bounds.fy_px[0], bounds.cy_px[0]], [0, 0, 1]]),
         np.array([[bounds.fx_px[1], 0, bounds.cx_px[1]], [0, bounds.fy_px[1], bounds.cy_px[1]], [0, 0, 1]]),
     )
-    Omega = K @ R_c
-    chi = K @ t_c
+    return K @ R_c, K @ t_c
+
+
+def theta_box(bounds: CameraBoundsConfig, point_box_m: Intervals) -> IntervalArray:
+    """The box [θ_lo, θ_hi] that contains θ for every camera and point in the bounds.
+
+    Interval arithmetic through the same formulas as :func:`theta_from_physical`.
+    """
+    Omega, chi = _projection_box(bounds)
     x = IntervalArray.of(*np.array(point_box_m).T)
     lo, hi = [], []
     for k in range(3):
