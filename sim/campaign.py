@@ -53,6 +53,7 @@ from vscbf_service.config import VscbfConfig
 from vscbf_service.controller import limit_speed
 from vscbf_service.core import PointMeasurement
 from vscbf_service.frame import Frame, Intrinsics
+from vscbf_service.jsonable import jsonable
 from vscbf_service.kinematics import UR3Kinematics
 
 ARMS = ("exact", "paper", "off", "ibvs")
@@ -578,8 +579,8 @@ def run_campaign(
     table["wall_time_s"] = time.perf_counter() - t0
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "trials.json").write_text(json.dumps(_jsonable(results), indent=1))
-        (out_dir / "table.json").write_text(json.dumps(_jsonable(table), indent=2))
+        (out_dir / "trials.json").write_text(json.dumps(jsonable(results), indent=1))
+        (out_dir / "table.json").write_text(json.dumps(jsonable(table), indent=2))
         (out_dir / "table.md").write_text(markdown_table(table))
     return table
 
@@ -654,13 +655,3 @@ def markdown_table(table: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, float) and not math.isfinite(x):
-        return None if math.isnan(x) else ("inf" if x > 0 else "-inf")
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.floating | np.integer | np.bool_):
-        return _jsonable(x.item())
-    return x

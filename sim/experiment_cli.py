@@ -9,22 +9,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, float) and not math.isfinite(x):
-        return None if math.isnan(x) else ("inf" if x > 0 else "-inf")
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    return x
+from vscbf_service.jsonable import jsonable
 
 
 def _cmd_paper(args: argparse.Namespace) -> int:
@@ -51,8 +42,8 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     files = plot_run(series_from_record(record, (spec.camera.width_px, spec.camera.height_px)), out)
     summary["plots"] = [str(f) for f in files]
     summary["record"] = str(result.record_path)
-    (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
-    print(json.dumps(_jsonable(summary), indent=2))
+    (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=2))
+    print(json.dumps(jsonable(summary), indent=2))
     ok = (
         summary["converged"] and summary["placed"] and float(summary["min_h"]) >= 0  # type: ignore[arg-type]
         and float(summary["min_clearance_m"]) > 0  # type: ignore[arg-type]
@@ -74,7 +65,7 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
         preset=args.gains, progress=not args.quiet,
     )
     print(markdown_table(table))
-    print(json.dumps(_jsonable(table), indent=2))
+    print(json.dumps(jsonable(table), indent=2))
     return 0
 
 
@@ -84,7 +75,7 @@ def _cmd_bench_sim(args: argparse.Namespace) -> int:
     from vscbf_service.config import load_config
 
     cfg = load_config(args.config) if args.config else None
-    print(json.dumps(_jsonable(bench_closed_loop(cfg, args.seconds)), indent=2))
+    print(json.dumps(jsonable(bench_closed_loop(cfg, args.seconds)), indent=2))
     return 0
 
 

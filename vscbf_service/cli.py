@@ -5,31 +5,16 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from vscbf_service.errors import VscbfError
-
-
-def _json_default(value: object) -> object:
-    if isinstance(value, float) and not math.isfinite(value):
-        return str(value)
-    raise TypeError(f"not JSON serialisable: {value!r}")
+from vscbf_service.jsonable import jsonable
 
 
 def _dump(obj: object) -> str:
-    def clean(x: object) -> object:
-        if isinstance(x, float) and not math.isfinite(x):
-            return None if math.isnan(x) else ("inf" if x > 0 else "-inf")
-        if isinstance(x, dict):
-            return {k: clean(v) for k, v in x.items()}
-        if isinstance(x, list | tuple):
-            return [clean(v) for v in x]
-        return x
-
-    return json.dumps(clean(obj), indent=2, default=_json_default)
+    return json.dumps(jsonable(obj), indent=2)
 
 
 def _cmd_demo_kinematic(args: argparse.Namespace) -> int:
