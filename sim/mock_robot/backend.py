@@ -10,8 +10,11 @@ the scene's UR3 and gripper; the command line's default).
 from __future__ import annotations
 
 import abc
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+
+import numpy as np
 
 
 @dataclass(frozen=True)
@@ -56,3 +59,20 @@ class RobotBackend(abc.ABC):
 
     def set_tool_digital_output(self, index: int, value: bool) -> None:  # noqa: B027
         """Drive tool digital output ``index`` (the gripper). Default: nothing to drive."""
+
+
+def velocity_target(
+    qd_rad_s: Sequence[float], accel_rad_s2: float, speed_limits_rad_s: np.ndarray, max_accel_rad_s2: float
+) -> tuple[np.ndarray, float]:
+    """A commanded joint velocity made safe for a backend: (target [rad/s], accel [rad/s²]).
+
+    A malformed or non-finite velocity becomes zero (fail closed); the velocity is clamped
+    to the speed limits and the acceleration to (0, max], a bad one taking the maximum.
+    """
+    target = np.array(qd_rad_s, dtype=float)
+    if target.shape != (6,) or not np.all(np.isfinite(target)):
+        target = np.zeros(6)
+    accel = float(accel_rad_s2)
+    if not math.isfinite(accel) or accel <= 0:
+        accel = max_accel_rad_s2
+    return np.clip(target, -speed_limits_rad_s, speed_limits_rad_s), min(accel, max_accel_rad_s2)

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from drivers.robot import UR3_SPEED_LIMITS_RAD_S
-from sim.mock_robot.backend import BackendState, RobotBackend
+from sim.mock_robot.backend import BackendState, RobotBackend, velocity_target
 from sim.mock_robot.pose import TCPPoseModel
 
 #: a UR3 home pose [rad]: upright arm, tool pointing down
@@ -53,14 +53,9 @@ class KinematicBackend(RobotBackend):
 
     def set_velocity_target(self, qd_rad_s: Sequence[float], accel_rad_s2: float) -> None:
         """Aim at ``qd`` [rad/s], clamped to the speed limits, slewing at ``accel`` [rad/s²]."""
-        target = np.array(qd_rad_s, dtype=float)
-        if target.shape != (6,) or not np.all(np.isfinite(target)):
-            target = np.zeros(6)  # fail closed
-        accel = float(accel_rad_s2)
-        if not math.isfinite(accel) or accel <= 0:
-            accel = self._max_accel
-        self._target_qd = np.clip(target, -self._speed_limits, self._speed_limits)
-        self._accel = min(accel, self._max_accel)
+        self._target_qd, self._accel = velocity_target(
+            qd_rad_s, accel_rad_s2, self._speed_limits, self._max_accel
+        )
 
     def halt(self) -> None:
         """Stop at once."""

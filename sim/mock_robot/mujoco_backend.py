@@ -26,7 +26,6 @@ runs in real time on its own thread.
 
 from __future__ import annotations
 
-import math
 import threading
 from collections.abc import Sequence
 from pathlib import Path
@@ -35,7 +34,7 @@ import mujoco
 import numpy as np
 
 from drivers.robot import UR3_SPEED_LIMITS_RAD_S
-from sim.mock_robot.backend import BackendState, RobotBackend
+from sim.mock_robot.backend import BackendState, RobotBackend, velocity_target
 from sim.mock_robot.pose import TCPPoseModel
 from sim.scene import ARM_JOINTS, SceneSpec, Simulation, load_scene
 
@@ -146,15 +145,10 @@ class MuJoCoBackend(RobotBackend):
 
     def set_velocity_target(self, qd_rad_s: Sequence[float], accel_rad_s2: float) -> None:
         """Aim at ``qd`` [rad/s], clamped to the speed limits, ramping at ``accel`` [rad/s²]."""
-        target = np.array(qd_rad_s, dtype=float)
-        if target.shape != (6,) or not np.all(np.isfinite(target)):
-            target = np.zeros(6)  # fail closed
-        accel = float(accel_rad_s2)
-        if not math.isfinite(accel) or accel <= 0:
-            accel = self._max_accel
+        target, accel = velocity_target(qd_rad_s, accel_rad_s2, self._speed_limits, self._max_accel)
         with self.lock:
-            self._target_qd = np.clip(target, -self._speed_limits, self._speed_limits)
-            self._sim.speedj(self._target_qd, min(accel, self._max_accel))
+            self._target_qd = target
+            self._sim.speedj(target, accel)
 
     def halt(self) -> None:
         """Stop at once where the arm is: no velocity, no command, the servo holds this pose."""
