@@ -693,7 +693,12 @@ def test_interpreter_exits_with_an_open_publisher_and_a_connected_monitor(port):
             try:
                 assert wait_for(lambda: inbox.count("vscbf/ur3/event") >= 1)
                 assert wait_for(lambda: cmd.matching_status.matching)
-                cmd.put("stop")
+                # A put can race the child's access-control set-up; repeat it (bounded)
+                # until the child has taken the command and left.
+                deadline = time.monotonic() + 15
+                while child.poll() is None and time.monotonic() < deadline:
+                    cmd.put("stop")
+                    time.sleep(0.1)
                 out, err = child.communicate(timeout=30)
             finally:
                 cmd.undeclare()
