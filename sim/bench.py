@@ -30,13 +30,13 @@ from typing import Any
 
 import numpy as np
 
-from sim.kinematic import excitation_command
 from sim.render import RgbdRenderer
 from sim.scene import Simulation, build_model, load_scene
 from vscbf_service.cbf import ObstacleMeasurement
 from vscbf_service.config import load_config
 from vscbf_service.core import ControlCore, PointMeasurement
 from vscbf_service.errors import VscbfError
+from vscbf_service.excitation import excitation_command
 from vscbf_service.frame import Frame
 from vscbf_service.perception import Outcome, Perception, PerceptionResult, feature_point
 

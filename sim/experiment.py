@@ -30,33 +30,49 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import mujoco
 import numpy as np
 
 from drivers.robot import CommandLimits, CommandRefusedError
 from sim.clearance import Clearance, ClearanceMonitor
-from sim.kinematic import excitation_command
 from sim.render import RgbdRenderer
-from sim.run_record import RECORD_FILE, CycleRecord, RunRecorder
 from sim.scene import ROBOT_CLEARANCE_BODIES, SceneSpec, Simulation, build_model, load_scene
-from sim.sim_robot import SimRobot, rotation_vector
+from sim.sim_robot import SimRobot
 from vscbf_service import camera_model as cm
 from vscbf_service.cbf import ObstacleMeasurement
 from vscbf_service.config import VscbfConfig, config_dir, load_config
 from vscbf_service.core import ControlCore, ControlStep, PointMeasurement
 from vscbf_service.errors import VscbfError
+from vscbf_service.excitation import excitation_command
 from vscbf_service.frame import Frame
 from vscbf_service.kinematics import UR3Kinematics
-from vscbf_service.perception import Outcome, Perception, PerceptionResult, PointResult
+from vscbf_service.measurements import (
+    FEATURE_EXTENT,
+    FeatureTracker,
+    obstacle_measurements,
+    point_measurement,
+)
+from vscbf_service.motion import (
+    back_project,
+    cartesian_velocity,
+    down_rotation,
+    flange_yaw,
+    marker_yaw_in_tool,
+    rz,
+)
+from vscbf_service.perception import Perception, PerceptionResult, PointResult
+from vscbf_service.run_record import RECORD_FILE, CycleRecord, RunRecorder
+from vscbf_service.task import Y_D1_PX, Y_D2_PX, TaskSettings
 
-#: the paper's desired pixels: grasp (on the object's marker) and place (on the place marker) [px]
-Y_D1_PX = (461.0, 460.0)
-Y_D2_PX = (359.0, 258.0)
+__all__ = [
+    "Y_D1_PX", "Y_D2_PX", "ClosedLoop", "ExperimentSettings", "back_project", "cartesian_velocity",
+    "down_rotation", "obstacle_measurements", "point_measurement", "run_paper_task",
+]
+
 #: the gain presets: the project's tuned defaults and the paper's experiment gains
 PRESETS = {"tuned": "core.toml", "paper": "paper-gains.toml"}
 
@@ -75,38 +91,8 @@ def with_mode(cfg: VscbfConfig, mode: str) -> VscbfConfig:
     return dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, mode=mode))  # type: ignore[arg-type]
 
 
-@dataclass(frozen=True)
-class ExperimentSettings:
-    """The task's parameters (pixels [px], lengths [m], times [s], speeds [m/s], [rad/s])."""
-
-    y_d1_px: tuple[float, float] = Y_D1_PX
-    y_d2_px: tuple[float, float] = Y_D2_PX
-    #: a servo phase has converged when ‖Δy‖ < goal_px for hold_s
-    goal_px: float = 0.7
-    hold_s: float = 0.5
-    servo_timeout_s: float = 40.0
-    #: the longest a target may stay out of sight in a servo phase before the run aborts
-    lost_timeout_s: float = 3.0
-    #: speedj's acceleration of the leading axis [rad/s²] and its expiry time [s]
-    accel_rad_s2: float = 8.0
-    command_time_s: float = 0.1
-    #: where the object's top face sits in the tool frame when grasped: the pads (tool z
-    #: 0.04..0.10) hold its top 4 cm, so it does not turn in the fingers when the servo tilts
-    grasp_depth_in_tool_m: float = 0.06
-    pregrasp_height_m: float = 0.06
-    lift_m: float = 0.20
-    #: gap between the object's bottom and the place pad when released
-    release_gap_m: float = 0.008
-    retreat_m: float = 0.06
-    #: scripted motions: speed caps and the proportional gain [1/s]
-    max_speed_m_s: float = 0.06
-    max_rate_rad_s: float = 0.5
-    move_gain_per_s: float = 2.0
-    move_tolerance_m: float = 0.002
-    move_timeout_s: float = 8.0
-    gripper_s: float = 0.8
-    #: a placed object lies within this of the place marker's centre (horizontally)
-    place_tolerance_m: float = 0.025
+#: the task's parameters (the service's ``[task]`` section)
+ExperimentSettings = TaskSettings
 
 
 # --------------------------------------------------------------------------- truth
@@ -129,126 +115,6 @@ def marker_point(sim: Simulation, which: str) -> np.ndarray:
         return p + R @ np.array([0.0, 0.0, spec.object.size_m[2] / 2 + 0.001])
     R, p = sim.body_pose("place")
     return p + R @ np.array([0.0, 0.0, 0.003])
-
-
-# --------------------------------------------------------------------------- perception → core
-
-
-def obstacle_measurements(
-    result: PerceptionResult, names: Mapping[int, str], size_px: tuple[int, int]
-) -> dict[str, ObstacleMeasurement]:
-    """The core's obstacle inputs from perception.
-
-    A disc whose centre lies outside the image (a partly visible obstacle) is replaced
-    by the disc centred at the nearest image pixel whose radius grows by the shift: it
-    contains the original, so h can only decrease (conservative).
-    """
-    w, h = size_px
-    out = {}
-    for obs in result.visible_obstacles():
-        c = np.asarray(obs.y_px, dtype=float)
-        clipped = np.clip(c, [0.0, 0.0], [w - 1.0, h - 1.0])
-        radius = float(obs.r_px + np.linalg.norm(c - clipped))
-        out[names[obs.marker_id]] = ObstacleMeasurement(clipped, radius, float(obs.z_min_m))
-    return out
-
-
-def point_measurement(point: PointResult) -> PointMeasurement | None:
-    """The core's target input from perception (None unless measured with depth)."""
-    obs = point.observation
-    if obs is None or point.outcome not in (Outcome.OK, Outcome.PARTLY_VISIBLE):
-        return None
-    return PointMeasurement(np.asarray(obs.y_px, dtype=float), float(obs.depth_m))
-
-
-#: the object's feature point lies this many half-diagonals from its marker's centre
-FEATURE_EXTENT = 1.6
-#: the black square's corners in OpenCV's order, in half-sides of the square
-_UNIT_SQUARE = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
-
-
-def _plane_depth(frame: Frame, centre: np.ndarray, corners: np.ndarray, y_px: np.ndarray) -> float | None:
-    """Depth [m] at ``y_px`` of the plane that carries a marker (its corners), or None.
-
-    On a plane the inverse depth is affine in the pixels: 1/z = a u + b v + c, fitted by
-    least squares to the valid depths inside the marker (its quad shrunk by 0.8).
-    """
-    quad = centre + 0.8 * (corners - centre)
-    h, w = frame.height, frame.width
-    u0, v0 = max(int(quad[:, 0].min()), 0), max(int(quad[:, 1].min()), 0)
-    u1, v1 = min(int(quad[:, 0].max()) + 2, w), min(int(quad[:, 1].max()) + 2, h)
-    if u1 <= u0 or v1 <= v0:
-        return None
-    mask = np.zeros((v1 - v0, u1 - u0), dtype=np.uint8)
-    cv2.fillConvexPoly(mask, np.round(quad - [u0, v0]).astype(np.int32), 1)
-    z = np.asarray(frame.depth_m)[v0:v1, u0:u1]
-    vv, uu = np.nonzero(mask.astype(bool) & np.isfinite(z))
-    if vv.size < 12:
-        return None
-    A = np.stack([uu + u0, vv + v0, np.ones_like(uu)], axis=1).astype(float)
-    coeffs = np.linalg.lstsq(A, 1.0 / z[vv, uu].astype(float), rcond=None)[0]
-    inv = float(coeffs @ [y_px[0], y_px[1], 1.0])
-    return 1.0 / inv if inv > 1e-3 else None
-
-
-# --------------------------------------------------------------------------- scripted motion
-
-
-def down_rotation(yaw_rad: float) -> np.ndarray:
-    """Flange orientation with the tool z axis pointing straight down, turned by ``yaw_rad``."""
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
-
-
-def cartesian_velocity(
-    kin: UR3Kinematics, q: np.ndarray, p_goal: np.ndarray, R_goal: np.ndarray, s: ExperimentSettings
-) -> tuple[np.ndarray, float]:
-    """Joint velocities [rad/s] that move the flange towards (p_goal, R_goal); the position error [m].
-
-    Resolved rate: a capped proportional twist in the base frame, mapped through the
-    pseudo-inverse of the flange Jacobian (LOCAL frame, so rotated into it first).
-    """
-    st = kin.state(q)
-    dp = p_goal - st.xi
-    err = float(np.linalg.norm(dp))
-    v = s.move_gain_per_s * dp
-    speed = float(np.linalg.norm(v))
-    if speed > s.max_speed_m_s:
-        v *= s.max_speed_m_s / speed
-    w = s.move_gain_per_s * rotation_vector(R_goal @ st.R.T)
-    rate = float(np.linalg.norm(w))
-    if rate > s.max_rate_rad_s:
-        w *= s.max_rate_rad_s / rate
-    twist_local = np.concatenate([st.R.T @ v, st.R.T @ w])
-    return np.linalg.pinv(st.J_local, rcond=1e-3) @ twist_local, err
-
-
-def back_project(cfg: VscbfConfig, kin: UR3Kinematics, q: np.ndarray, meas: PointMeasurement) -> np.ndarray:
-    """The point [m] (base frame) at pixel y and depth ᶜz, as the nominal camera believes."""
-    cam = cm.CameraTruth.from_config(cfg.camera.nominal)
-    ray = np.linalg.solve(cam.K, np.array([meas.y_px[0], meas.y_px[1], 1.0])) * meas.depth_m
-    R_c, t_c = cam.extrinsic
-    R, xi = kin.flange_pose(q)
-    return np.asarray(R @ (R_c.T @ (ray - t_c)) + xi)
-
-
-def marker_yaw_in_tool(point: PointResult) -> float:
-    """Rotation about the tool axis [rad] that aligns the fingers with the marker's edges.
-
-    The image axes are taken as the tool's x and y (nominal mounting); the result is
-    reduced to [−π/4, π/4] (a square object grips the same every quarter turn).
-    """
-    det = point.detection
-    if det is None:
-        return 0.0
-    d = det.corners[1] - det.corners[0]
-    angle = math.atan2(float(d[1]), float(d[0]))
-    return (angle + math.pi / 4) % (math.pi / 2) - math.pi / 4
-
-
-def flange_yaw(R: np.ndarray) -> float:
-    """Yaw [rad] of the flange's x axis projected on the table."""
-    return math.atan2(float(R[1, 0]), float(R[0, 0]))
 
 
 # --------------------------------------------------------------------------- contacts
@@ -378,45 +244,23 @@ class ClosedLoop:
         self.stats = LoopStats()
         self.last_frame: Frame | None = None
         self.tracked = "object"
-        #: the tracked point on the object's marker: a corner of its black square (see feature())
-        self.corner_index: int | None = None
+        #: the tracked point on the object's marker, through a corner of its black square
+        self.features = FeatureTracker(self.size_px)
         self._corner_local_m: np.ndarray | None = None
 
     def track(self, which: str) -> None:
         """Track the object's (``"object"``) or the place's (``"place"``) marker from now on."""
         self.tracked = which
+        self.features.track(which)
         self.core.reset_target()
 
     def feature(self, point: PointResult) -> PointMeasurement | None:
-        """The tracked feature point of a marker.
-
-        The place marker's feature is its centre. The object's is a point rigidly attached
-        to its marker's plane: ``FEATURE_EXTENT`` half-diagonals out from the centre,
-        through the corner of the black square that is lowest (then rightmost) in the image
-        at first sighting (then always through the same physical corner). y_d1 = [461, 460]
-        lies 20 px from the image's bottom edge: a marker centred on it, or even with its
-        corner on it, would touch the border and be lost. The pixel is mapped exactly
-        through the homography of the four detected corners; its depth is the marker
-        plane's (inverse depth, affine in the pixels on a plane, fitted to the valid depths
-        inside the marker) at that pixel.
-        """
-        meas = point_measurement(point)
-        if self.tracked != "object" or meas is None or point.detection is None or self.last_frame is None:
-            return meas
-        corners = point.detection.corners
-        if self.corner_index is None:
-            self.corner_index = int(np.argmax(corners[:, 1] + 0.25 * corners[:, 0]))
-            self._corner_local_m = self._corner_in_object(corners[self.corner_index])
-        H = cv2.getPerspectiveTransform(_UNIT_SQUARE.astype(np.float32), corners.astype(np.float32))
-        local = FEATURE_EXTENT * _UNIT_SQUARE[self.corner_index]
-        y = cv2.perspectiveTransform(local.reshape(1, 1, 2).astype(np.float64), H).reshape(2)
-        w, h = self.size_px
-        if not (0.0 <= y[0] <= w - 1 and 0.0 <= y[1] <= h - 1):
-            return None
-        depth = _plane_depth(self.last_frame, point.detection.centre, corners, y)
-        if depth is None:
-            return None
-        return PointMeasurement(np.asarray(y, dtype=float), depth)
+        """The tracked feature point (:class:`~vscbf_service.measurements.FeatureTracker`)."""
+        first = self.features.corner_index is None
+        meas = self.features(point, self.last_frame)
+        if first and self.features.corner_index is not None and point.detection is not None:
+            self._corner_local_m = self._corner_in_object(point.detection.corners[self.features.corner_index])
+        return meas
 
     def _corner_in_object(self, y_px: np.ndarray) -> np.ndarray:
         """The feature point in the object frame [m], through the corner projecting nearest ``y_px``.
@@ -736,7 +580,7 @@ def _grasp(loop: ClosedLoop) -> str:
         return "approach: object marker not measured"
     top = back_project(loop.cfg, loop.kin, loop.q, meas)
     R_now, _ = loop.kin.flange_pose(loop.q)
-    R_goal = down_rotation(flange_yaw(R_now)) @ _rz(marker_yaw_in_tool(point))
+    R_goal = down_rotation(flange_yaw(R_now)) @ rz(marker_yaw_in_tool(point))
     grip = top - R_goal @ np.array([0.0, 0.0, s.grasp_depth_in_tool_m])
     above = grip + np.array([0.0, 0.0, s.pregrasp_height_m])
     if not loop.move_to("approach", above, R_goal) or not loop.move_to("approach", grip, R_goal):
@@ -790,11 +634,6 @@ def _is_placed(loop: ClosedLoop) -> bool:
     upright = where["object_tilt_deg"] < 10.0
     resting = abs(where["object_height_m"] - loop.spec.object.size_m[2] / 2) < 0.01
     return bool(upright and resting and where["object_to_place_m"] < loop.settings.place_tolerance_m)
-
-
-def _rz(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 # --------------------------------------------------------------------------- benchmark

@@ -23,10 +23,10 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     import dataclasses
 
     from sim.experiment import ExperimentSettings, preset_config, run_paper_task, with_mode
-    from sim.run_record import load_run_record
     from sim.scene import load_scene
     from vscbf_service.config import load_config
     from vscbf_service.plots import plot_run, series_from_record
+    from vscbf_service.run_record import load_run_record
 
     cfg = load_config(args.config) if args.config else preset_config(args.gains)
     cfg = with_mode(cfg, args.mode)

@@ -20,14 +20,11 @@ from vscbf_service import camera_model as cm
 from vscbf_service.cbf import ObstacleMeasurement
 from vscbf_service.config import CameraBoundsConfig, VscbfConfig
 from vscbf_service.core import ControlCore, ControlStep, PointMeasurement
+from vscbf_service.excitation import excitation_command
 from vscbf_service.kinematics import UR3Kinematics
 
 #: the UR3 looking straight down at the table, camera about 0.29 m above it
 Q_START = np.array([0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0])
-
-_EXCITATION_CYCLES = np.array([1.0, 2.0, 3.0, 2.0, 3.0, 1.0])
-_EXCITATION_PHASE = np.array([0.0, 1.1, 2.3, 0.7, 1.9, 2.9])
-
 
 def sample_camera(bounds: CameraBoundsConfig, rng: np.random.Generator) -> cm.CameraTruth:
     """A camera drawn uniformly from the physical box of Assumption 1."""
@@ -40,36 +37,6 @@ def sample_camera(bounds: CameraBoundsConfig, rng: np.random.Generator) -> cm.Ca
         np.array([u(i) for i in bounds.mount_xyz_m]),
         np.array([u(i) for i in bounds.mount_rpy_rad]),
     )
-
-
-def excitation_velocity(t_s: float, amplitude_rad: float, period_s: float) -> np.ndarray:
-    """Joint velocities [rad/s] of the excitation over ``period_s``.
-
-    q_j(t) = (a / k_j) (sin(2π k_j t / T + φ_j) − sin φ_j) with integer k_j: every joint
-    moves with the same speed amplitude a 2π / T and is back at its start at t = T.
-    """
-    w = 2 * math.pi * _EXCITATION_CYCLES / period_s
-    return amplitude_rad / _EXCITATION_CYCLES * w * np.cos(w * t_s + _EXCITATION_PHASE)
-
-
-def excitation_offset(t_s: float, amplitude_rad: float, period_s: float) -> np.ndarray:
-    """Joint offsets [rad] of the excitation from its start pose (integral of the above)."""
-    w = 2 * math.pi * _EXCITATION_CYCLES / period_s
-    a = amplitude_rad / _EXCITATION_CYCLES
-    return a * (np.sin(w * t_s + _EXCITATION_PHASE) - np.sin(_EXCITATION_PHASE))
-
-
-def excitation_command(
-    t_s: float, q: np.ndarray, q_start: np.ndarray, amplitude_rad: float, period_s: float,
-    gain_per_s: float = 2.0,
-) -> np.ndarray:
-    """Excitation reference velocity [rad/s], tracking q_start + offset(t) in joint space.
-
-    The feedback term keeps the excitation on its path when the safety filter has
-    changed earlier commands, so such changes do not accumulate into a drift.
-    """
-    target = q_start + excitation_offset(t_s, amplitude_rad, period_s)
-    return excitation_velocity(t_s, amplitude_rad, period_s) + gain_per_s * (target - q)
 
 
 @dataclass(frozen=True)

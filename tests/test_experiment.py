@@ -15,12 +15,12 @@ from sim.experiment import (
     with_mode,
 )
 from sim.experiment_cli import main as experiment_main
-from sim.run_record import CycleRecord, RunRecorder, load_run_record
 from sim.scene import load_scene
 from vscbf_service.core import PointMeasurement
 from vscbf_service.errors import VscbfError
 from vscbf_service.perception import ObstacleObservation, RegionSource
 from vscbf_service.plots import plot_run, series_from_record
+from vscbf_service.run_record import CycleRecord, RunRecorder, load_run_record
 
 
 def test_gain_presets():

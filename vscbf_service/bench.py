@@ -54,7 +54,8 @@ def bench_control(
     cfg: VscbfConfig, cycles: int = 10_000, cvxpy_every: int = 10, seed: int = 0
 ) -> dict[str, Any]:
     """Time ``cycles`` full control cycles of closed-loop runs; see the module doc."""
-    from sim.kinematic import default_scenario, excitation_command, measure, place_obstacles_on_path
+    from sim.kinematic import default_scenario, measure, place_obstacles_on_path
+    from vscbf_service.excitation import excitation_command
 
     cfg = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, mode="exact"))
     kin = UR3Kinematics(cfg.robot.flange_frame)

@@ -3,7 +3,7 @@
 :func:`plot_run` draws a :class:`RunSeries`, the arrays that every run gives: the
 kinematic demo's :class:`~sim.kinematic.KinematicRun` (:func:`series_from_kinematic`)
 and the rendered experiment's run record (:func:`series_from_record`, from
-``sim.run_record.RunRecord``), so both give the same plots.
+``vscbf_service.run_record.RunRecord``), so both give the same plots.
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ def series_from_kinematic(run: Any) -> RunSeries:
 
 
 def series_from_record(record: Any, image_size_px: tuple[int, int] = (640, 480)) -> RunSeries:
-    """The series of a loaded run record (``sim.run_record.RunRecord``)."""
+    """The series of a loaded run record (``vscbf_service.run_record.RunRecord``)."""
     return RunSeries(
         mode=record.mode,
         names=tuple(record.names),

@@ -150,19 +150,26 @@ def _vec(value: Any, n: int) -> list[float]:
 
 
 def load_run_record(path: str | Path, mode: str = "") -> RunRecord:
-    """Read ``record.jsonl`` (or a directory that holds one) into a :class:`RunRecord`."""
+    """Read ``record.jsonl`` (or a directory that holds one) into a :class:`RunRecord`.
+
+    A last line without its newline (a run that crashed mid-write) is skipped; any other
+    line that is not JSON raises :class:`ValueError` naming it.
+    """
     path = Path(path)
     if path.is_dir():
         path = path / RECORD_FILE
     rows = []
     with open(path, encoding="utf-8") as fh:
-        for number, line in enumerate(fh, 1):
-            if not line.strip():
-                continue
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError as error:
-                raise ValueError(f"{path}:{number}: not a JSON line: {error}") from error
+        lines = fh.readlines()
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError as error:
+            if number == len(lines) and not line.endswith("\n"):
+                break  # the line a crash cut short: the record up to it stands
+            raise ValueError(f"{path}:{number}: not a JSON line: {error}") from error
     names: list[str] = []
     for row in rows:
         for name in row["h_m"]:
