@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from vscbf_service.jsonable import jsonable
+from vscbf_service.run_dir import write_run_metadata
 
 
 def _cmd_paper(args: argparse.Namespace) -> int:
@@ -34,6 +35,9 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     settings = dataclasses.replace(ExperimentSettings(), servo_timeout_s=args.servo_timeout)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    write_run_metadata(
+        out, cfg, command="experiment paper", gains=args.config or args.gains, scene=args.scene, mode=args.mode
+    )
     result = run_paper_task(cfg, spec, out_dir=out, settings=settings)
     summary = dict(result.summary)
     summary["gains"] = args.config or args.gains
@@ -60,6 +64,8 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
     from sim.campaign import CampaignSettings, markdown_table, run_campaign
 
     settings = dataclasses.replace(CampaignSettings(), scale=args.scale)
+    write_run_metadata(Path(args.out), settings, command="campaign", trials=args.trials, seed=args.seed,
+                       gains=args.gains)
     table = run_campaign(
         args.trials, args.seed, out_dir=Path(args.out), jobs=args.jobs, settings=settings,
         preset=args.gains, progress=not args.quiet,
