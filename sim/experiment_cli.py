@@ -36,7 +36,8 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_run_metadata(
-        out, cfg, command="experiment paper", gains=args.config or args.gains, scene=args.scene, mode=args.mode
+        out, cfg, command="experiment paper", gains=args.config or args.gains, scene=args.scene,
+        mode=args.mode,
     )
     result = run_paper_task(cfg, spec, out_dir=out, settings=settings)
     summary = dict(result.summary)
