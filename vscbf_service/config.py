@@ -336,6 +336,103 @@ class RtdeConfig:
 
 
 @dataclass(frozen=True)
+class TaskConfig:
+    """The ``[task]`` section: the grasp-and-place task (``vscbf_service.task``).
+
+    Pixels [px], lengths [m], times [s], speeds [m/s] and [rad/s].
+    """
+
+    #: the desired pixels of the grasp and the place servo (the paper's (27a))
+    y_d1_px: Vector = _vec(2, (461.0, 460.0))
+    y_d2_px: Vector = _vec(2, (359.0, 258.0))
+    #: a servo phase has converged when ‖Δy‖ < goal_px for hold_s
+    goal_px: float = 0.7
+    hold_s: float = 0.5
+    servo_timeout_s: float = 40.0
+    #: the longest a target may stay out of sight in a servo phase before the run aborts
+    lost_timeout_s: float = 3.0
+    #: speedj's acceleration of the leading axis [rad/s²] and its expiry time [s]
+    accel_rad_s2: float = 8.0
+    command_time_s: float = 0.1
+    #: where the object's top face sits in the tool frame when grasped: the pads (tool z
+    #: 0.04..0.10) hold its top 4 cm, so it does not turn in the fingers when the servo tilts
+    grasp_depth_in_tool_m: float = 0.06
+    pregrasp_height_m: float = 0.06
+    lift_m: float = 0.20
+    #: the object's height [m] (the lower move puts its bottom just above the place marker)
+    object_height_m: float = 0.05
+    #: gap between the object's bottom and the place pad when released
+    release_gap_m: float = 0.008
+    retreat_m: float = 0.06
+    #: scripted motions: speed caps and the proportional gain [1/s]
+    max_speed_m_s: float = 0.06
+    max_rate_rad_s: float = 0.5
+    move_gain_per_s: float = 2.0
+    move_tolerance_m: float = 0.002
+    move_timeout_s: float = 8.0
+    gripper_s: float = 0.8
+    #: a placed object lies within this of the place marker's centre (horizontally)
+    place_tolerance_m: float = 0.025
+
+    def _validate(self, ctx: _Context, key: str) -> None:
+        for name in ("goal_px", "accel_rad_s2", "command_time_s", "max_speed_m_s", "max_rate_rad_s",
+                     "move_gain_per_s", "move_tolerance_m", "move_timeout_s", "servo_timeout_s"):
+            if getattr(self, name) <= 0:
+                raise ctx.error(f"{key}.{name}", f"must be > 0, got {getattr(self, name)}")
+        for name in ("hold_s", "lost_timeout_s", "gripper_s", "lift_m", "retreat_m", "pregrasp_height_m"):
+            if getattr(self, name) < 0:
+                raise ctx.error(f"{key}.{name}", f"must be >= 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """The ``[service]`` section: which camera and robot the service runs with, and its timing.
+
+    ``camera``: ``sim`` (MuJoCo, rendered at the robot's reported joint angles),
+    ``realsense`` (a live D435i) or ``replay`` (a recording, ``recording``). Paths are
+    relative to the configuration file.
+    """
+
+    camera: Literal["sim", "realsense", "replay"] = "sim"
+    #: the MuJoCo scene of the sim camera and of a mock robot that the service starts
+    scene: str = "paper"
+    #: the recording that ``replay`` plays (.bag, rosbag2 directory or .db3)
+    recording: str = ""
+    #: replay at the recording's pace (else as fast as the loop takes frames)
+    replay_realtime: bool = True
+    #: the D435i's serial number ('' takes the first one found)
+    realsense_serial: str = ""
+    #: start ``vscbf mock-robot`` when nothing listens on rtde.host:rtde_port (127.0.0.1 only)
+    start_mock_robot: bool = False
+    mock_robot_backend: Literal["mujoco", "kinematic"] = "mujoco"
+    #: how long to wait for a mock robot that the service started [s]
+    mock_robot_start_timeout_s: float = 20.0
+    #: where run directories go (each run: <run_dir>/<UTC time>-<robot>)
+    run_dir: str = "runs"
+    #: without a new valid frame for this long, the arm is stopped [s]
+    frame_timeout_s: float = 0.075
+    #: the robot's state counts as stale after this long [s]
+    robot_state_timeout_s: float = 0.05
+    #: how often the loop checks the robot, commands and signals between frames [s]
+    health_poll_s: float = 0.004
+    #: deceleration of every stop the service commands [rad/s²]
+    stop_decel_rad_s2: float = 4.0
+    #: stderr log lines: one JSON object per line (journald) or plain text
+    log_format: Literal["json", "text"] = "json"
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+
+    def _validate(self, ctx: _Context, key: str) -> None:
+        for name in ("frame_timeout_s", "robot_state_timeout_s", "health_poll_s", "stop_decel_rad_s2",
+                     "mock_robot_start_timeout_s"):
+            if getattr(self, name) <= 0:
+                raise ctx.error(f"{key}.{name}", f"must be > 0, got {getattr(self, name)}")
+        if self.health_poll_s > 0.05:
+            raise ctx.error(f"{key}.health_poll_s", f"must be <= 0.05 s, got {self.health_poll_s}")
+        if self.camera == "replay" and not self.recording:
+            raise ctx.error(f"{key}.recording", "camera = 'replay' needs a recording path")
+
+
+@dataclass(frozen=True)
 class VscbfConfig:
     """The root of a vscbf configuration file."""
 
@@ -348,6 +445,8 @@ class VscbfConfig:
     loop: LoopConfig = field(default_factory=LoopConfig)
     rtde: RtdeConfig = field(default_factory=RtdeConfig)
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
+    service: ServiceConfig = field(default_factory=ServiceConfig)
 
 
 # --------------------------------------------------------------------------- loading
@@ -359,16 +458,44 @@ def config_dir() -> Path:
 
 
 def load_config(path: str | Path | None = None) -> VscbfConfig:
-    """Load and validate a configuration file (default: ``config/core.toml``)."""
+    """Load and validate a configuration file (default: ``config/core.toml``).
+
+    A file may start from another: a top-level ``extends = "core.toml"`` (a path relative
+    to the file) loads that one first and overrides it table by table, key by key.
+    """
     path = Path(path) if path is not None else config_dir() / "core.toml"
+    return config_from_mapping(_load_toml(path, ()), file=path)
+
+
+def _load_toml(path: Path, chain: tuple[Path, ...]) -> dict[str, Any]:
     try:
         with open(path, "rb") as fh:
             data = tomllib.load(fh)
     except FileNotFoundError as error:
         raise ConfigError("no such file", file=path) from error
+    except IsADirectoryError as error:
+        raise ConfigError("is a directory, not a TOML file", file=path) from error
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"not valid TOML: {error}", file=path) from error
-    return config_from_mapping(data, file=path)
+    base = data.pop("extends", None)
+    if base is None:
+        return data
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"must be a file name, got {base!r}", file=path, key="extends")
+    base_path = (path.parent / base).resolve()
+    if base_path in chain or base_path == path.resolve():
+        raise ConfigError(f"extends {base!r} makes a cycle", file=path, key="extends")
+    return _merge(_load_toml(base_path, (*chain, path.resolve())), data)
+
+
+def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = _merge(dict(out[key]), value)
+        else:
+            out[key] = value
+    return out
 
 
 def config_from_mapping(data: Mapping[str, Any], *, file: str | Path | None = None) -> VscbfConfig:

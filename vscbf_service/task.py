@@ -1,46 +1,294 @@
 """The task sequence: excitation, servo to y_d1, grasp, servo to y_d2, release, done.
 
-(Module under construction: the settings are shared with the simulation's experiment.)
+:class:`TaskSequencer` is pure control logic (no I/O, no clock of its own): every cycle
+the service hands it the task time, the joint angles and what perception found, and it
+answers with what this cycle asks of the control core (:class:`TaskStep`: the phase,
+the desired pixel or a reference velocity, a gripper action). Each transition is an
+:class:`TaskEvent`, with its cause.
+
+The phases (the experiment in ``sim.experiment`` runs the same ones):
+
+1. ``excite``: joint motions about the start pose (``vscbf_service.excitation``) for
+   ``loop.excitation_s``: informative samples for the estimators.
+2. ``servo_grasp``: servo the object's feature point to y_d1 until ‖Δy‖ < ``goal_px``
+   for ``hold_s``.
+3. ``approach``: back-project the object marker's centre with its depth and the
+   *nominal* camera, move above it and around it (tool axis down, fingers along the
+   marker's edges); ``grasp``: close the gripper; ``lift``.
+4. ``servo_place``: the target estimator restarts on the place marker, servoed to y_d2.
+5. ``lower`` onto the place marker; ``release``: open; ``retreat``: up; ``done``.
+
+A servo phase whose target stays out of sight longer than ``lost_timeout_s``, or that
+does not converge in ``servo_timeout_s``, and a move that does not arrive within
+``move_timeout_s``, end the task in ``failed``. Every scripted motion is a reference
+velocity that still passes through the safety filter.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from vscbf_service.config import LoopConfig, TaskConfig, VscbfConfig
+from vscbf_service.core import PointMeasurement
+from vscbf_service.excitation import excitation_command
+from vscbf_service.frame import Frame
+from vscbf_service.kinematics import UR3Kinematics
+from vscbf_service.measurements import FeatureTracker, point_measurement
+from vscbf_service.motion import (
+    back_project,
+    cartesian_velocity,
+    down_rotation,
+    flange_yaw,
+    marker_yaw_in_tool,
+    rz,
+)
+from vscbf_service.perception import PerceptionResult
 
 #: the paper's desired pixels: grasp (on the object's marker) and place (on the place marker) [px]
 Y_D1_PX = (461.0, 460.0)
 Y_D2_PX = (359.0, 258.0)
 
+#: the task's parameters are the ``[task]`` section
+TaskSettings = TaskConfig
 
-@dataclass(frozen=True)
-class TaskSettings:
-    """The task's parameters (pixels [px], lengths [m], times [s], speeds [m/s], [rad/s])."""
+#: the phases in their order; ``failed`` can follow any of them
+PHASES = (
+    "excite", "servo_grasp", "approach", "grasp", "lift",
+    "servo_place", "lower", "release", "retreat", "done",
+)
+FINAL_PHASES = frozenset({"done", "failed"})
+SERVO_PHASES = frozenset({"servo_grasp", "servo_place"})
+_AFTER_MOVE = {"approach": "grasp", "lift": "servo_place", "lower": "release", "retreat": "done"}
 
-    y_d1_px: tuple[float, float] = Y_D1_PX
-    y_d2_px: tuple[float, float] = Y_D2_PX
-    #: a servo phase has converged when ‖Δy‖ < goal_px for hold_s
-    goal_px: float = 0.7
-    hold_s: float = 0.5
-    servo_timeout_s: float = 40.0
-    #: the longest a target may stay out of sight in a servo phase before the run aborts
-    lost_timeout_s: float = 3.0
-    #: speedj's acceleration of the leading axis [rad/s²] and its expiry time [s]
-    accel_rad_s2: float = 8.0
-    command_time_s: float = 0.1
-    #: where the object's top face sits in the tool frame when grasped: the pads (tool z
-    #: 0.04..0.10) hold its top 4 cm, so it does not turn in the fingers when the servo tilts
-    grasp_depth_in_tool_m: float = 0.06
-    pregrasp_height_m: float = 0.06
-    lift_m: float = 0.20
-    #: gap between the object's bottom and the place pad when released
-    release_gap_m: float = 0.008
-    retreat_m: float = 0.06
-    #: scripted motions: speed caps and the proportional gain [1/s]
-    max_speed_m_s: float = 0.06
-    max_rate_rad_s: float = 0.5
-    move_gain_per_s: float = 2.0
-    move_tolerance_m: float = 0.002
-    move_timeout_s: float = 8.0
-    gripper_s: float = 0.8
-    #: a placed object lies within this of the place marker's centre (horizontally)
-    place_tolerance_m: float = 0.025
+
+class TaskEvent(NamedTuple):
+    """A transition: ``kind`` (``phase``, ``failed``, ``done``), the new phase, why, when [s]."""
+
+    kind: str
+    phase: str
+    previous: str
+    cause: str
+    t_s: float
+
+
+class TaskStep(NamedTuple):
+    """What one cycle asks of the control core.
+
+    ``target``: the tracked feature point's measurement (None when not measured);
+    ``y_d_px``: the desired pixel in a servo phase (the nominal controller runs);
+    ``u_reference_rad_s``: a reference velocity otherwise (the filter still applies);
+    ``gripper``: True close / False open / None leave it; ``reset_target``: restart the
+    target estimator (a new marker is tracked from this cycle on); ``needs_target``:
+    without ``target`` this cycle has no valid input (the arm must stop).
+    """
+
+    phase: str
+    target: PointMeasurement | None
+    y_d_px: np.ndarray | None
+    u_reference_rad_s: np.ndarray | None
+    gripper: bool | None
+    reset_target: bool
+    needs_target: bool
+
+
+@dataclass
+class _Move:
+    """A scripted motion through a list of flange goals (position [m], rotation)."""
+
+    goals: list[tuple[np.ndarray, np.ndarray]]
+    started_s: float
+
+
+class TaskSequencer:
+    """The grasp-and-place task as a state machine over cycles (see the module docstring)."""
+
+    def __init__(self, cfg: VscbfConfig, kin: UR3Kinematics, size_px: tuple[int, int]):
+        self.cfg = cfg
+        self.settings: TaskConfig = cfg.task
+        self.loop: LoopConfig = cfg.loop
+        self.kin = kin
+        self.features = FeatureTracker(size_px)
+        self.phase = "excite"
+        self.failure = ""
+        self.events: list[TaskEvent] = []
+        self._entered_s: float | None = None
+        self._q_start: np.ndarray | None = None
+        self._held = 0
+        self._lost_since_s: float | None = None
+        self._move: _Move | None = None
+        self._reset_pending = False
+        self._last_dy_px = math.inf
+        self._q: np.ndarray | None = None
+        #: the final ‖Δy‖ [px] and the time to goal [s] of each servo phase
+        self.servo_results: dict[str, tuple[float, float]] = {}
+
+    @property
+    def finished(self) -> bool:
+        """The task is over (done or failed)."""
+        return self.phase in FINAL_PHASES
+
+    def drain_events(self) -> list[TaskEvent]:
+        """The transitions since the last call."""
+        out, self.events = self.events, []
+        return out
+
+    def fail(self, cause: str, t_s: float) -> None:
+        """End the task in ``failed`` with ``cause`` (also for faults the service decides)."""
+        if self.finished:
+            return
+        self.failure = cause
+        self._go("failed", cause, t_s, kind="failed")
+
+    def _go(self, phase: str, cause: str, t_s: float, kind: str = "phase") -> None:
+        previous, self.phase = self.phase, phase
+        self._entered_s = t_s
+        self._held = 0
+        self._lost_since_s = None
+        self._move = None
+        if phase == "done":
+            kind = "done"
+        self.events.append(TaskEvent(kind, phase, previous, cause, t_s))
+
+    # ---------------------------------------------------------------- the cycle
+
+    def step(self, t_s: float, q: np.ndarray, result: PerceptionResult, frame: Frame | None) -> TaskStep:
+        """The request of the cycle at task time ``t_s`` [s] with joint angles ``q`` [rad]."""
+        self._q = np.array(q, dtype=float)
+        if self._entered_s is None:
+            self._entered_s = t_s
+            self.events.append(TaskEvent("phase", self.phase, "", "task started", t_s))
+        for _ in range(len(PHASES)):  # a transition may lead straight into the next phase
+            phase = self.phase
+            out = self._dispatch(t_s, q, result, frame)
+            if out is not None:
+                reset, self._reset_pending = self._reset_pending, False
+                return out._replace(reset_target=reset)
+            if self.phase == phase:  # pragma: no cover - every handler returns or moves on
+                break
+        return self._hold(None)
+
+    def _dispatch(
+        self, t_s: float, q: np.ndarray, result: PerceptionResult, frame: Frame | None
+    ) -> TaskStep | None:
+        p = self.phase
+        if p == "excite":
+            return self._excite(t_s, q)
+        if p in SERVO_PHASES:
+            return self._servo(t_s, result, frame)
+        if p in ("approach", "lift", "lower", "retreat"):
+            return self._moving(t_s, q, result)
+        if p in ("grasp", "release"):
+            return self._gripper(t_s, p == "grasp")
+        return self._hold(None)
+
+    def _hold(self, target: PointMeasurement | None, gripper: bool | None = None) -> TaskStep:
+        return TaskStep(self.phase, target, None, np.zeros(6), gripper, False, False)
+
+    def _excite(self, t_s: float, q: np.ndarray) -> TaskStep | None:
+        assert self._entered_s is not None
+        if self._q_start is None:
+            self._q_start = np.array(q, dtype=float)
+        elapsed = t_s - self._entered_s
+        if elapsed >= self.loop.excitation_s:
+            self._go("servo_grasp", f"excitation of {self.loop.excitation_s:g} s done", t_s)
+            return None
+        u = excitation_command(
+            elapsed, q, self._q_start, self.loop.excitation_amplitude_rad, self.loop.excitation_s
+        )
+        return TaskStep(self.phase, None, None, u, None, False, False)
+
+    def _servo(self, t_s: float, result: PerceptionResult, frame: Frame | None) -> TaskStep | None:
+        s = self.settings
+        assert self._entered_s is not None
+        y_d = np.array(s.y_d1_px if self.phase == "servo_grasp" else s.y_d2_px, dtype=float)
+        target = self.features(self.features.point(result), frame)
+        elapsed = t_s - self._entered_s
+        if elapsed > s.servo_timeout_s:
+            why = f"not converged in {s.servo_timeout_s:g} s (‖Δy‖ {self._last_dy_px:.2f} px)"
+            self.fail(f"{self.phase}: {why}", t_s)
+            return None
+        if target is None:
+            if self._lost_since_s is None:
+                self._lost_since_s = t_s
+            self._held = 0
+            if t_s - self._lost_since_s > s.lost_timeout_s:
+                self.fail(f"{self.phase}: target out of sight for more than {s.lost_timeout_s:g} s", t_s)
+                return None
+            return TaskStep(self.phase, None, y_d, None, None, False, True)
+        self._lost_since_s = None
+        self._last_dy_px = float(np.linalg.norm(target.y_px - y_d))
+        self._held = self._held + 1 if self._last_dy_px < s.goal_px else 0
+        if self._held * (1.0 / self.loop.rate_hz) >= s.hold_s:
+            self.servo_results[self.phase] = (self._last_dy_px, elapsed - s.hold_s)
+            if self.phase == "servo_grasp":
+                self._start_approach(t_s, result)
+            else:
+                self._start_lower(t_s, result)
+            return None
+        return TaskStep(self.phase, target, y_d, None, None, False, True)
+
+    def _start_approach(self, t_s: float, result: PerceptionResult) -> None:
+        s = self.settings
+        point = result.target
+        meas = point_measurement(point)  # the marker's centre: the middle of the object's top
+        if meas is None or self._q is None:
+            self.fail("approach: object marker not measured", t_s)
+            return
+        q = self._q
+        top = back_project(self.cfg, self.kin, q, meas)
+        R_now, _ = self.kin.flange_pose(q)
+        R_goal = down_rotation(flange_yaw(R_now)) @ rz(marker_yaw_in_tool(point))
+        grip = top - R_goal @ np.array([0.0, 0.0, s.grasp_depth_in_tool_m])
+        above = grip + np.array([0.0, 0.0, s.pregrasp_height_m])
+        self._go("approach", f"‖Δy‖ < {s.goal_px:g} px for {s.hold_s:g} s at y_d1", t_s)
+        self._move = _Move([(above, R_goal), (grip, R_goal)], t_s)
+
+    def _start_lower(self, t_s: float, result: PerceptionResult) -> None:
+        s = self.settings
+        meas = point_measurement(result.place)
+        if meas is None or self._q is None:
+            self.fail("lower: place marker not measured", t_s)
+            return
+        q = self._q
+        pad = back_project(self.cfg, self.kin, q, meas)
+        R_now, _ = self.kin.flange_pose(q)
+        R_goal = down_rotation(flange_yaw(R_now))
+        goal = pad + np.array([0.0, 0.0, s.grasp_depth_in_tool_m + s.object_height_m + s.release_gap_m])
+        self._go("lower", f"‖Δy‖ < {s.goal_px:g} px for {s.hold_s:g} s at y_d2", t_s)
+        self._move = _Move([(goal + np.array([0.0, 0.0, 0.03]), R_goal), (goal, R_goal)], t_s)
+
+    def _moving(self, t_s: float, q: np.ndarray, result: PerceptionResult) -> TaskStep | None:
+        s = self.settings
+        move = self._move
+        if move is None:  # lift / retreat: straight up from where the flange is
+            R, p = self.kin.flange_pose(q)
+            rise = s.lift_m if self.phase == "lift" else s.retreat_m
+            move = self._move = _Move([(p + np.array([0.0, 0.0, rise]), R)], t_s)
+        if t_s - move.started_s > s.move_timeout_s:
+            self.fail(f"{self.phase}: did not arrive within {s.move_timeout_s:g} s", t_s)
+            return None
+        p_goal, R_goal = move.goals[0]
+        u, err = cartesian_velocity(self.kin, q, p_goal, R_goal, s)
+        if err < s.move_tolerance_m:
+            move.goals.pop(0)
+            if not move.goals:
+                nxt = _AFTER_MOVE[self.phase]
+                self._go(nxt, f"{self.phase}: arrived within {s.move_tolerance_m * 1e3:g} mm", t_s)
+                if nxt == "servo_place":
+                    self.features.track("place")
+                    self._reset_pending = True
+                return None
+            p_goal, R_goal = move.goals[0]
+            u, _ = cartesian_velocity(self.kin, q, p_goal, R_goal, s)
+        return TaskStep(self.phase, None, None, u, None, False, False)
+
+    def _gripper(self, t_s: float, close: bool) -> TaskStep | None:
+        assert self._entered_s is not None
+        if t_s - self._entered_s >= self.settings.gripper_s:
+            self._go("lift" if close else "retreat", f"gripper {'closed' if close else 'open'}", t_s)
+            return None
+        return TaskStep(self.phase, None, None, np.zeros(6), close, False, False)
