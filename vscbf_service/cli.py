@@ -61,7 +61,9 @@ def _cmd_bench_control(args: argparse.Namespace) -> int:
 
 
 #: modules that add subcommands of their own: each has ``register(subparsers)``
-_SUBCOMMAND_MODULES = ("sim.experiment_cli", "sim.mock_robot.cli", "drivers.camera.cli")
+_SUBCOMMAND_MODULES = (
+    "sim.experiment_cli", "sim.mock_robot.cli", "drivers.camera.cli", "vscbf_service.report_cli",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -4,10 +4,13 @@
 kinematic demo's :class:`~sim.kinematic.KinematicRun` (:func:`series_from_kinematic`)
 and the rendered experiment's run record (:func:`series_from_record`, from
 ``vscbf_service.run_record.RunRecord``), so both give the same plots.
+:func:`plot_campaign` draws a campaign's per-arm distributions (:class:`CampaignSeries`)
+and :func:`plot_campaign_h` the h(t) of a campaign's recorded runs.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -146,6 +149,110 @@ def plot_run(s: RunSeries, out_dir: Path) -> list[Path]:
         ax.set(xlabel="t [s]", ylabel="[m]", title="true clearance (gripper, camera, flange to obstacles)")
         files.append(_save(fig, out_dir / "clearance.png"))
     return files
+
+
+@dataclass(frozen=True)
+class CampaignSeries:
+    """Per-trial values of a campaign, per arm (``inf`` and NaN kept: they are counted, not drawn).
+
+    ``arms`` in table order; ``blocking`` arm → (n,) bool, whether each of the arm's trials
+    had a blocker on the unfiltered path; ``metrics`` metric name (a key of
+    :data:`CAMPAIGN_METRICS`) → arm → (n,) values in the metric's unit.
+    """
+
+    arms: tuple[str, ...]
+    blocking: Mapping[str, np.ndarray]
+    metrics: Mapping[str, Mapping[str, np.ndarray]]
+
+
+#: campaign metric → (file, axis label, title, whether 0 is the safety boundary)
+CAMPAIGN_METRICS: dict[str, tuple[str, str, str, bool]] = {
+    "min_h": ("campaign_min_h.png", "min h over the run [m]", "lowest h_i per run", True),
+    "min_clearance_m": (
+        "campaign_min_clearance.png", "min true clearance [m]", "lowest true clearance per run", True
+    ),
+    "time_to_goal_s": ("campaign_time_to_goal.png", "time to goal [s]", "time to goal per run", False),
+    "final_pixel_error_px": (
+        "campaign_final_pixel_error.png", "final ‖Δy‖ [px]", "final image error per run", False
+    ),
+}
+
+
+def plot_campaign(s: CampaignSeries, out_dir: Path) -> list[Path]:
+    """Write one strip-and-box plot per metric of :data:`CAMPAIGN_METRICS` in ``s``; returns the files.
+
+    Each arm's runs are dots (crosses for trials with a blocker) over a box of their finite
+    values; below the arm's name, how many runs had no finite value (``∞``: min h of a run
+    that never saw an obstacle; ``n/a``: no time to goal, the run did not converge).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = []
+    rng = np.random.default_rng(0)  # the strips' horizontal jitter, the same on every report
+    for metric, (file, ylabel, title, boundary) in CAMPAIGN_METRICS.items():
+        if metric not in s.metrics:
+            continue
+        per_arm = s.metrics[metric]
+        fig, ax = plt.subplots(figsize=(7, 4))
+        labels = []
+        for i, arm in enumerate(s.arms):
+            v = np.asarray(per_arm.get(arm, np.empty(0)), dtype=float)
+            blocked = np.asarray(s.blocking.get(arm, np.zeros(len(v), dtype=bool)), dtype=bool)
+            finite = np.isfinite(v)
+            if finite.any():
+                ax.boxplot([v[finite]], positions=[i], widths=0.5, showfliers=False,
+                           medianprops={"color": "k"})
+            x = i + rng.uniform(-0.15, 0.15, len(v))
+            free = finite & ~blocked
+            hit = finite & blocked
+            ax.plot(x[free], v[free], "o", ms=4, color="tab:blue", alpha=0.7,
+                    label="no blocker" if i == 0 else None)
+            ax.plot(x[hit], v[hit], "x", ms=6, color="tab:red",
+                    label="blocker on the unfiltered path" if i == 0 else None)
+            label = f"{arm}\n(n={len(v)})"
+            n_inf = int(np.sum(np.isinf(v)))
+            n_nan = int(np.sum(np.isnan(v)))
+            if n_inf:
+                label += f"\n{n_inf} ∞"
+            if n_nan:
+                label += f"\n{n_nan} n/a"
+            labels.append(label)
+        ax.set_xticks(range(len(s.arms)), labels)
+        ax.set_xlim(-0.6, len(s.arms) - 0.4)
+        if boundary:
+            ax.axhline(0.0, color="k", lw=0.8)
+        ax.set(ylabel=ylabel, title=title)
+        ax.legend(fontsize=7, loc="best")
+        files.append(_save(fig, out_dir / file))
+    return files
+
+
+def plot_campaign_h(runs: Mapping[str, Sequence[RunSeries]], out_dir: Path) -> Path:
+    """Write ``campaign_h.png``: min_i h_i(t) of every recorded run, one panel per arm; returns it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    arms = list(runs)
+    fig, axes = plt.subplots(len(arms), 1, figsize=(7, 2.2 + 1.6 * len(arms)), sharex=True, squeeze=False)
+    for ax, arm in zip(axes[:, 0], arms, strict=True):
+        for series in runs[arm]:
+            h = np.asarray(series.h, dtype=float).reshape(len(series.t_s), -1)
+            seen = np.isfinite(h).any(axis=1)
+            lowest = np.full(len(series.t_s), np.nan)
+            lowest[seen] = np.nanmin(h[seen], axis=1)
+            ax.plot(series.t_s, lowest, lw=0.8)
+        ax.axhline(0.0, color="k", lw=0.8)
+        ax.set_ylabel(f"{arm}\nmin h_i [m]")
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.suptitle("lowest h_i(t) of every recorded run")
+    return _save(fig, out_dir / "campaign_h.png")
 
 
 def _save(fig: Any, path: Path) -> Path:
