@@ -262,6 +262,9 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
 
+_NUM_TD = '<td class="num">'
+
+
 def _kv_table(rows: Iterable[tuple[str, Any]], header: tuple[str, str] = ("", "")) -> str:
     out = ["<table>"]
     if any(header):
@@ -280,7 +283,7 @@ def _grid_table(
     for i, row in enumerate(rows):
         cls = f' class="{_e(row_classes[i])}"' if i < len(row_classes) and row_classes[i] else ""
         cells = "".join(
-            f"<td{' class=\"num\"' if _is_number(v) else ''}>{_e(format_value(v))}</td>" for v in row
+            (_NUM_TD if _is_number(v) else "<td>") + f"{_e(format_value(v))}</td>" for v in row
         )
         out.append(f"<tr{cls}>{cells}</tr>")
     out.append("</table>")
@@ -533,9 +536,8 @@ def campaign_findings(trials: Sequence[Mapping[str, Any]], arms: Sequence[str]) 
         unprotected = [r for r in hit if _as_float(r.get("min_h")) >= 0]
         no_h = [r for r in rows if _as_float(r.get("min_h")) == math.inf]
         failed = Counter(str(r.get("failure")) for r in rows if r.get("failure"))
-        parts = [f"{len(hit)} of {len(rows)} runs collided " + (
-            f"({len(hit_blocked)} of the {len(blocked)} with a blocker)" if blocked else "(none had a blocker)"
-        )]
+        with_blocker = f"{len(hit_blocked)} of the {len(blocked)} with a blocker" if blocked else "no blocker"
+        parts = [f"{len(hit)} of {len(rows)} runs collided ({with_blocker})"]
         parts.append(f"{len(below)} with min h < 0")
         if unprotected:
             trials_ids = ", ".join(str(r["trial"]) for r in unprotected)
