@@ -252,6 +252,9 @@ def test_errors_name_the_problem(tmp_path: Path, run_dir: Path) -> None:
     (run_dir / "summary.json").write_text("{truncated")
     with pytest.raises(ReportError, match=r"summary.json: not valid JSON"):
         write_report(run_dir)
+    (run_dir / "summary.json").write_text("[1]")
+    with pytest.raises(ReportError, match=r"summary.json: not a JSON object"):
+        write_report(run_dir)
     (run_dir / "summary.json").write_text("{}")
     (run_dir / "events.jsonl").write_text('{"t_s": 1}\nnot json\n')
     with pytest.raises(ReportError, match=r"events.jsonl: line 2: not a JSON line"):

@@ -138,14 +138,17 @@ def detect_kind(run_dir: str | Path) -> str:
     )
 
 
-def read_json_file(path: Path) -> Any:
-    """A JSON file's content, None when absent; :class:`ReportError` when it is not JSON."""
+def read_json_file(path: Path, kind: type = object) -> Any:
+    """A JSON file's content, None when absent; :class:`ReportError` when it is not JSON or not a ``kind``."""
     if not path.exists():
         return None
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        value = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise ReportError(f"not valid JSON: {error}", path=path) from error
+    if not isinstance(value, kind):
+        raise ReportError(f"not a JSON {'object' if kind is dict else kind.__name__}", path=path)
+    return value
 
 
 def read_record(path: Path, mode: str = "") -> RunRecord:
@@ -303,7 +306,7 @@ def _json_details(title: str, value: Any) -> str:
 
 def _versions_section(versions: Any) -> str:
     out = ["<h2>Software versions</h2>"]
-    if not isinstance(versions, Mapping):
+    if versions is None:
         out.append(f'<p class="note">{_e(VERSIONS_FILE)} absent: the run did not record its versions.</p>')
     else:
         head = [(k, v) for k, v in versions.items() if k != "packages"]
@@ -416,11 +419,9 @@ def run_figures(
 
 
 def _run_body(run_dir: Path, plots_dir: Path) -> tuple[list[str], list[Path], list[str]]:
-    summary = read_json_file(run_dir / SUMMARY_FILE)
-    config = read_json_file(run_dir / CONFIG_FILE)
-    versions = read_json_file(run_dir / VERSIONS_FILE)
-    if summary is not None and not isinstance(summary, Mapping):
-        raise ReportError("not a JSON object", path=run_dir / SUMMARY_FILE)
+    summary = read_json_file(run_dir / SUMMARY_FILE, dict)
+    config = read_json_file(run_dir / CONFIG_FILE, dict)
+    versions = read_json_file(run_dir / VERSIONS_FILE, dict)
     record = read_record(run_dir / RECORD_FILE, mode=_run_mode(config, summary))
     events = read_events(run_dir / EVENTS_FILE)
     files, notes = run_figures(record, plots_dir, _image_size(config))
@@ -562,12 +563,10 @@ def _campaign_records(run_dir: Path, size_px: tuple[int, int]) -> dict[str, list
 
 
 def _campaign_body(run_dir: Path, plots_dir: Path) -> tuple[list[str], list[Path], list[str]]:
-    table = read_json_file(run_dir / TABLE_FILE)
+    table = read_json_file(run_dir / TABLE_FILE, dict)
     trials_raw = read_json_file(run_dir / TRIALS_FILE)
-    config = read_json_file(run_dir / CONFIG_FILE)
-    versions = read_json_file(run_dir / VERSIONS_FILE)
-    if table is not None and not isinstance(table, Mapping):
-        raise ReportError("not a JSON object", path=run_dir / TABLE_FILE)
+    config = read_json_file(run_dir / CONFIG_FILE, dict)
+    versions = read_json_file(run_dir / VERSIONS_FILE, dict)
     trials = _validate_trials(trials_raw, run_dir / TRIALS_FILE) if trials_raw is not None else None
     body = ["<h2>Summary</h2>"]
     notes = []
