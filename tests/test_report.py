@@ -80,7 +80,8 @@ def run_dir(tmp_path: Path) -> Path:
     write_run_metadata(d, {"filter": {"mode": "exact"}, "camera": {"width_px": 640, "height_px": 480}},
                        command="experiment paper", mode="exact")
     events = [
-        {"t_s": 0.5, "kind": "phase", "message": "servo_grasp started", "level": "info", "data": None},
+        {"t_s": 0.5, "kind": "phase", "message": "servo_grasp started", "level": "info", "data": None,
+         "cause": "excitation done"},
         {"t_s": 1.25, "kind": "filter", "message": "QP <infeasible> & slack", "level": "warning",
          "data": {"slack": 0.01}},
     ]
@@ -153,6 +154,7 @@ def test_run_report(run_dir: Path) -> None:
     assert format_value(0.2 - 0.002 * 39) in page
     # events, escaped, warning highlighted
     assert "QP &lt;infeasible&gt; &amp; slack" in page and '<tr class="warning">' in page
+    assert "servo_grasp started" in page and "excitation done" in page
     assert "<details><summary>config.json" in page and "experiment paper" in page
     assert "git_commit" in page and "numpy" in page
 

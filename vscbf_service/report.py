@@ -52,6 +52,7 @@ _TRIAL_DIR = re.compile(r"^trial(\d+)-(.+)$")
 #: the fields every line of a run record has (:class:`~vscbf_service.run_record.CycleRecord`)
 _RECORD_FIELDS = ("t_s", "phase", "q_rad", "y_px", "y_d_px", "dy_px", "h_m", "u_nom_rad_s", "u_rad_s",
                   "theta_rel_err", "clearance_m", "clearance_per_obstacle_m", "ok", "reason")
+_EVENT_FIELDS = ("t_s", "kind", "message", "level", "data")
 NO_TRUTH = "no ground truth on a real robot"
 
 _CAPTIONS = {
@@ -204,9 +205,14 @@ def read_events(path: Path) -> list[Event]:
             raise ReportError(f"line {number}: not a JSON line: {error}", path=path) from error
         if not isinstance(row, dict):
             raise ReportError(f"line {number}: not a JSON object", path=path)
+        data = row.get("data")
+        # keys beyond the five are kept with the data rather than dropped from the log
+        extra = {k: v for k, v in row.items() if k not in _EVENT_FIELDS}
+        if extra:
+            data = extra if data is None else {**extra, "data": data}
         events.append(Event(
             t_s=_as_float(row.get("t_s")), kind=str(row.get("kind", "")), message=str(row.get("message", "")),
-            level=str(row.get("level", "info")), data=row.get("data"),
+            level=str(row.get("level", "info")), data=data,
         ))
     return events
 
