@@ -29,8 +29,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import platform
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -133,8 +134,16 @@ class ContactCounter:
             b = model.body(body).id
             return {g for g in range(model.ngeom) if model.geom_bodyid[g] == b}
 
-        self._robot = set().union(*(geoms(b) for b in ROBOT_CLEARANCE_BODIES))
-        self._obstacles = set().union(*(geoms(o.name) for o in spec.obstacles))
+        robot = set().union(*(geoms(b) for b in ROBOT_CLEARANCE_BODIES))
+        obstacles = set().union(*(geoms(o.name) for o in spec.obstacles))
+        # partners[g]: the geoms that make a robot–obstacle pair with geom g (either order);
+        # plain sets and lists: a physics step has a handful of contacts, numpy's per-call
+        # cost would exceed the lookups
+        self._partners: list[set[int]] = [set() for _ in range(model.ngeom)]
+        for r in robot:
+            self._partners[r] |= obstacles
+        for o in obstacles:
+            self._partners[o] |= robot
         self.gap_steps = gap_steps
         self.episodes = 0
         self.steps_in_contact = 0
@@ -142,13 +151,11 @@ class ContactCounter:
 
     def __call__(self, data: mujoco.MjData) -> None:
         """Update from the contacts of the last physics step."""
+        n = data.ncon
         touching = False
-        if data.ncon:
-            for g1, g2 in data.contact.geom[: data.ncon]:
-                a, b = int(g1), int(g2)
-                if (a in self._robot and b in self._obstacles) or (b in self._robot and a in self._obstacles):
-                    touching = True
-                    break
+        if n:
+            partners = self._partners
+            touching = any(b in partners[a] for a, b in data.contact.geom[:n].tolist())
         if touching:
             self.steps_in_contact += 1
             if self._free_steps >= self.gap_steps:
@@ -185,11 +192,23 @@ class LoopStats:
     min_h: float = math.inf
     min_clearance_m: float = math.inf
     unprotected_cycles: int = 0
+    #: wall-clock cost of each cycle's stages: rendering (with any frame filter),
+    #: perception (markers, depth, and the measurements made of them), control (the core's
+    #: step and the command), diagnostics (true clearance, the run record), physics; and
+    #: of the whole cycle
     render_s: list[float] = field(default_factory=list)
     perception_s: list[float] = field(default_factory=list)
     control_s: list[float] = field(default_factory=list)
+    diagnostics_s: list[float] = field(default_factory=list)
     physics_s: list[float] = field(default_factory=list)
+    cycle_s: list[float] = field(default_factory=list)
+    #: the same stages' process CPU time (all threads: OpenCV's, the GL driver's) [s]
+    cpu_s: dict[str, list[float]] = field(default_factory=dict)
     reasons: dict[str, int] = field(default_factory=dict)
+
+    def add_cpu(self, stage: str, seconds: float) -> None:
+        """Record ``seconds`` of process CPU time for ``stage``."""
+        self.cpu_s.setdefault(stage, []).append(seconds)
 
 
 FrameFilter = Callable[[Frame], Frame]
@@ -242,6 +261,8 @@ class ClosedLoop:
         self.frame_filter = frame_filter
         self.noise = noise
         self.stats = LoopStats()
+        self._t0_s = self.sim.time_s
+        self._frames = 0
         self.last_frame: Frame | None = None
         self.tracked = "object"
         #: the tracked point on the object's marker, through a corner of its black square
@@ -310,15 +331,18 @@ class ClosedLoop:
 
     def perceive(self) -> PerceptionResult:
         """Render and perceive the current state."""
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         frame = self.renderer.render(self.sim.data)
         if self.frame_filter is not None:
             frame = self.frame_filter(frame)
         self.last_frame = frame
-        t1 = time.perf_counter()
+        c1, t1 = time.process_time(), time.perf_counter()
         result = self.perception(frame)
-        self.stats.render_s.append(t1 - t0)
-        self.stats.perception_s.append(time.perf_counter() - t1)
+        st = self.stats
+        st.render_s.append(t1 - t0)
+        st.perception_s.append(time.perf_counter() - t1)
+        st.add_cpu("render", c1 - c0)
+        st.add_cpu("perception", time.process_time() - c1)
         return result
 
     def cycle(
@@ -330,14 +354,19 @@ class ClosedLoop:
         controller: Controller | None = None,
     ) -> CycleOutcome:
         """One control cycle: perceive, control (core or ``controller``), command, advance 1/rate."""
+        st = self.stats
+        t_cycle = time.perf_counter()
         result = self.perceive()
+        c_meas, t_meas = time.process_time(), time.perf_counter()
         point = result.target if self.tracked == "object" else result.place
         target = self.feature(point)
         obstacles = obstacle_measurements(result, self.obstacle_names, self.size_px)
         if self.noise is not None:
             target, obstacles = self.noise(target, obstacles)
+        c0, t0 = time.process_time(), time.perf_counter()
+        st.perception_s[-1] += t0 - t_meas  # the measurements are perception's output
+        st.cpu_s["perception"][-1] += c0 - c_meas
         q = self.q
-        t0 = time.perf_counter()
         step: ControlStep | None = None
         reason = ""
         dy = None if (target is None or y_d_px is None) else np.asarray(target.y_px) - y_d_px
@@ -361,7 +390,6 @@ class ClosedLoop:
         except VscbfError as error:  # refused measurement: fail closed
             u = np.zeros(6)
             reason = f"{type(error).__name__}: {error}"
-        self.stats.control_s.append(time.perf_counter() - t0)
         try:
             self.robot.speedj(u.tolist(), self.settings.accel_rad_s2, self.settings.command_time_s)
         except CommandRefusedError as error:
@@ -370,11 +398,21 @@ class ClosedLoop:
             reason = reason or str(error)
         if not np.any(u) and step is not None:
             self.core.command_applied(np.zeros(6))
+        c1, t1 = time.process_time(), time.perf_counter()
         clearance = self.clearance(self.sim.data)
         self._account(phase, q, target, y_d_px, dy, step, u, clearance, reason, point.outcome.value)
-        t1 = time.perf_counter()
-        self.robot.advance(self.dt, self.contacts)
-        self.stats.physics_s.append(time.perf_counter() - t1)
+        c2, t2 = time.process_time(), time.perf_counter()
+        # physics up to the next frame's time: 16 or 17 steps of 2 ms per 1/30 s frame
+        self._frames += 1
+        steps = max(1, round((self._t0_s + self._frames * self.dt - self.sim.time_s) / self.sim.dt))
+        self.robot.advance(steps * self.sim.dt, self.contacts)
+        c3, t3 = time.process_time(), time.perf_counter()
+        st.control_s.append(t1 - t0)
+        st.diagnostics_s.append(t2 - t1)
+        st.physics_s.append(t3 - t2)
+        st.cycle_s.append(t3 - t_cycle)
+        for stage, dc in (("control", c1 - c0), ("diagnostics", c2 - c1), ("physics", c3 - c2)):
+            st.add_cpu(stage, dc)
         return CycleOutcome(result, target, step, clearance, dy)
 
     def _account(
@@ -551,13 +589,14 @@ def run_paper_task(
     return TaskResult(summary, record)
 
 
-def _frame_costs(st: LoopStats) -> dict[str, float]:
-    def med(x: list[float]) -> float:
-        return float(np.median(x) * 1e3) if x else math.nan
+def _frame_costs(st: LoopStats, statistic: Callable[[np.ndarray], float] = np.median) -> dict[str, float]:
+    """Per-frame cost of each stage [ms]: the ``statistic`` (median by default) over the cycles."""
+    def ms(x: list[float]) -> float:
+        return float(statistic(np.asarray(x)) * 1e3) if x else math.nan
 
     return {
-        "render": med(st.render_s), "perception": med(st.perception_s),
-        "control": med(st.control_s), "physics": med(st.physics_s),
+        "render": ms(st.render_s), "perception": ms(st.perception_s),
+        "control": ms(st.control_s), "physics": ms(st.physics_s),
     }
 
 
@@ -639,19 +678,55 @@ def _is_placed(loop: ClosedLoop) -> bool:
 # --------------------------------------------------------------------------- benchmark
 
 
-def bench_closed_loop(cfg: VscbfConfig | None = None, sim_seconds: float = 10.0) -> dict[str, float]:
-    """Time the rendered closed loop (500 Hz physics, rendering, perception, control at the loop rate).
+#: named start poses of the benchmark [rad]: the scene's start, and (paper scene) a view
+#: of the object and all three obstacles
+BENCH_START_POSES: dict[str, tuple[float, ...] | None] = {
+    "start": None,
+    "obstacles": (1.9707, -2.0881, 1.1636, -1.0961, -1.7516, 0.0238),
+}
 
-    Runs the paper task's excitation and grasp servo for ``sim_seconds`` of simulated time
-    [s]; returns the realtime factor (simulated / wall time) and the per-frame medians [ms].
+
+def bench_closed_loop(
+    cfg: VscbfConfig | None = None, sim_seconds: float = 10.0, *, start: str | Sequence[float] = "start",
+    scene: str = "paper",
+) -> dict[str, object]:
+    """Time the rendered closed loop (``vscbf bench sim``): 500 Hz physics, 30 Hz camera at 640x480.
+
+    Runs the paper task's excitation and grasp servo (:class:`ClosedLoop`, as
+    :func:`run_paper_task` runs them: render, perceive, control, command, step the
+    physics) for ``sim_seconds`` of simulated time [s], from ``start`` (a name of
+    :data:`BENCH_START_POSES` or six joint angles [rad]). Reports the realtime factor
+    (simulated / wall time of the whole loop) and per stage the median, mean and 90th
+    percentile of the per-frame wall-clock cost [ms] and the median process CPU time
+    (``*_cpu_ms``: all threads, so rendering's GL threads count; less sensitive to other
+    load on a shared machine). ``beyond_render_fraction`` is the share of a frame that
+    is not rendering, (perception + control + physics) / (render + perception + control
+    + physics) of the medians (``beyond_render_fraction_mean``: of the means).
+    Diagnostics that only the simulation runs (true clearance, contact counting is in
+    physics) are reported apart, ``diagnostics_median_ms``, and not in the fraction;
+    ``cycle_median_ms`` is the whole cycle.
     """
     cfg = cfg if cfg is not None else preset_config("tuned")
-    spec = load_scene("paper")
+    spec = load_scene(scene)
+    if isinstance(start, str):
+        if start not in BENCH_START_POSES:
+            raise VscbfError(f"unknown start pose {start!r} (known: {', '.join(BENCH_START_POSES)})")
+        q_start = BENCH_START_POSES[start]
+    else:
+        q_start = tuple(float(x) for x in start)
+        if len(q_start) != 6:
+            raise VscbfError(f"a start pose needs six joint angles, got {len(q_start)}")
+    if q_start is not None:
+        spec = dataclasses.replace(spec, robot=dataclasses.replace(spec.robot, start_q_rad=q_start))
     loop = ClosedLoop(cfg, spec)
     n = round(sim_seconds * cfg.loop.rate_hz)
     n_excite = min(n, round(cfg.loop.excitation_s * cfg.loop.rate_hz))
     q0 = loop.q
     y_d = np.array(loop.settings.y_d1_px)
+    visible: list[int] = []
+    target_frames = servo_frames = 0
+    loop.renderer.render(loop.sim.data)  # GL warm-up, not timed
+    t_sim0 = loop.sim.time_s
     wall0 = time.perf_counter()
     try:
         for k in range(n):
@@ -659,23 +734,46 @@ def bench_closed_loop(cfg: VscbfConfig | None = None, sim_seconds: float = 10.0)
                 u_ref = excitation_command(
                     k * loop.dt, loop.q, q0, cfg.loop.excitation_amplitude_rad, cfg.loop.excitation_s
                 )
-                loop.cycle("excite", u_reference=u_ref)
+                out = loop.cycle("excite", u_reference=u_ref)
             else:
-                loop.cycle("servo_grasp", y_d_px=y_d)
+                out = loop.cycle("servo_grasp", y_d_px=y_d)
+                servo_frames += 1
+            visible.append(len(out.perception.visible_obstacles()))
+            target_frames += out.target is not None
     finally:
         wall = time.perf_counter() - wall0
         loop.close()
-    costs = _frame_costs(loop.stats)
+    st = loop.stats
+    med, mean = _frame_costs(st), _frame_costs(st, np.mean)
+    p90 = _frame_costs(st, lambda x: float(np.percentile(x, 90)))
+
+    def fraction(c: dict[str, float]) -> float:
+        beyond = c["perception"] + c["control"] + c["physics"]
+        return beyond / (c["render"] + beyond)
+
+    simulated = loop.sim.time_s - t_sim0
     return {
-        "sim_time_s": loop.sim.time_s,
+        "sim_time_s": simulated,
         "wall_time_s": wall,
-        "realtime_factor": loop.sim.time_s / wall,
-        "frames": float(loop.stats.cycles),
+        "realtime_factor": simulated / wall,
+        "frames": float(st.cycles),
         "physics_hz": 1.0 / loop.sim.dt,
-        "render_median_ms": costs["render"],
-        "perception_median_ms": costs["perception"],
-        "control_median_ms": costs["control"],
-        "physics_median_ms": costs["physics"],
+        "camera_hz": float(cfg.loop.rate_hz),
+        **{f"{k}_median_ms": v for k, v in med.items()},
+        "beyond_render_fraction": fraction(med),
+        "beyond_render_fraction_mean": fraction(mean),
+        **{f"{k}_mean_ms": v for k, v in mean.items()},
+        **{f"{k}_p90_ms": v for k, v in p90.items()},
+        "diagnostics_median_ms": float(np.median(st.diagnostics_s) * 1e3) if st.diagnostics_s else math.nan,
+        "cycle_median_ms": float(np.median(st.cycle_s) * 1e3) if st.cycle_s else math.nan,
+        **{f"{k}_cpu_ms": float(np.median(v) * 1e3) for k, v in st.cpu_s.items()},
         "width_px": float(spec.camera.width_px),
         "height_px": float(spec.camera.height_px),
+        "start": start if isinstance(start, str) else list(q_start or ()),
+        "obstacles_visible_mean": float(np.mean(visible)) if visible else 0.0,
+        "frames_with_target": target_frames,
+        "servo_frames": servo_frames,
+        "failed_cycles": st.failed_cycles,
+        "python": platform.python_version(),
+        "machine": platform.machine(),
     }

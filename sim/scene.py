@@ -1030,6 +1030,7 @@ class Simulation:
         self.data.qpos[self._qadr] = q0
         self.data.act[self.model.actuator_actadr[self._arm_act]] = q0
         self._target_qd = np.zeros(6)
+        self._ramping = True
         self._acceleration = self.scene.robot.acceleration_rad_s2
         self.set_gripper(self.scene.robot.gripper_opening_m)
         s = (GRIPPER_MAX_OPENING_M - self.scene.robot.gripper_opening_m) / 2
@@ -1042,6 +1043,7 @@ class Simulation:
         if qd_arr.shape != (6,) or not np.all(np.isfinite(qd_arr)):
             raise ValueError(f"speedj needs 6 finite joint velocities, got {qd}")
         self._target_qd = qd_arr
+        self._ramping = True
         if acceleration_rad_s2 is not None:
             if acceleration_rad_s2 <= 0:
                 raise ValueError(f"speedj acceleration must be > 0, got {acceleration_rad_s2}")
@@ -1062,17 +1064,26 @@ class Simulation:
         return float(GRIPPER_MAX_OPENING_M - self.data.qpos[self._finger_q].sum())
 
     def step(self, duration_s: float | None = None) -> None:
-        """Advance the physics by ``duration_s`` [s] (one step if None)."""
+        """Advance the physics by ``duration_s`` [s] (one step if None).
+
+        The arm's velocity commands ramp to the speedj target at the acceleration limit;
+        once there they stay (the ramp is skipped until the next :meth:`speedj`).
+        """
         n = 1 if duration_s is None else max(1, round(duration_s / self.dt))
         ctrl = self.data.ctrl
         step_dv = self._acceleration * self.dt
+        model, data = self.model, self.data
         for _ in range(n):
-            current = ctrl[self._arm_act]
-            delta = self._target_qd - current
-            lead = float(np.max(np.abs(delta)))
-            if lead > 0.0:
-                ctrl[self._arm_act] = current + delta * min(1.0, step_dv / lead)
-            mujoco.mj_step(self.model, self.data)
+            if self._ramping:
+                current = ctrl[self._arm_act]
+                delta = self._target_qd - current
+                lead = float(np.max(np.abs(delta)))
+                if lead <= step_dv:
+                    ctrl[self._arm_act] = self._target_qd
+                    self._ramping = False
+                else:
+                    ctrl[self._arm_act] = current + delta * (step_dv / lead)
+            mujoco.mj_step(model, data)
 
     def flange_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Rotation (3x3) and position (3,) [m] of ``tool0`` in the base frame."""

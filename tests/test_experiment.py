@@ -129,7 +129,24 @@ def test_experiment_paper_command_writes_summary_record_and_plots(tmp_path):
 def test_bench_reports_the_realtime_factor_and_per_frame_costs():
     from sim.experiment import bench_closed_loop
 
-    result = bench_closed_loop(sim_seconds=0.3)
-    for key in ("realtime_factor", "render_median_ms", "perception_median_ms", "control_median_ms"):
-        assert result[key] > 0
-    assert result["frames"] == 9 and result["physics_hz"] == 500.0
+    result = bench_closed_loop(sim_seconds=0.4)
+    for key in ("realtime_factor", "render_median_ms", "perception_median_ms", "control_median_ms",
+                "physics_median_ms", "render_cpu_ms", "cycle_median_ms", "perception_mean_ms"):
+        assert result[key] > 0, key
+    assert result["frames"] == 12 and result["physics_hz"] == 500.0
+    assert result["sim_time_s"] == pytest.approx(12 / 30.0, abs=1e-9)  # 500 Hz steps, 30 Hz frames
+    assert (result["width_px"], result["height_px"]) == (640.0, 480.0)
+    beyond = sum(result[f"{k}_median_ms"] for k in ("perception", "control", "physics"))
+    assert result["beyond_render_fraction"] == pytest.approx(beyond / (beyond + result["render_median_ms"]))
+    assert 0 < result["beyond_render_fraction_mean"] < 1
+    assert result["frames_with_target"] == 12  # the object's marker is in view from the start
+    assert result["failed_cycles"] == 0
+
+
+def test_bench_starts_where_it_is_told():
+    from sim.experiment import bench_closed_loop
+
+    result = bench_closed_loop(sim_seconds=0.1, start="obstacles")
+    assert result["frames"] == 3 and result["obstacles_visible_mean"] >= 2
+    with pytest.raises(VscbfError):
+        bench_closed_loop(sim_seconds=0.1, start="nowhere")

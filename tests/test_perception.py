@@ -18,6 +18,7 @@ from vscbf_service.perception import (
     PerceptionConfig,
     RegionSource,
     _diagonal_centre,
+    detect_in_regions,
     detect_markers,
     feature_point,
     fit_support_plane,
@@ -312,3 +313,89 @@ def test_tracked_support_plane_is_the_ransac_plane():
     # a previous plane that is not the table any more: RANSAC finds the table again
     wrong = plane._replace(c=plane.c * 2.0)
     assert fit_support_plane(frame, previous=wrong) == plane
+
+
+# --------------------------------------------------------------------------- regions of interest
+
+
+def _counting(monkeypatch):
+    """Count the whole-frame searches (:func:`detect_markers`) that :class:`Perception` makes."""
+    import vscbf_service.perception as perception_module
+
+    calls = []
+    real = perception_module.detect_markers
+
+    def spy(*args, **kwargs):
+        calls.append(args[2] if len(args) > 2 else kwargs.get("scale"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(perception_module, "detect_markers", spy)
+    return calls
+
+
+@pytest.mark.parametrize("side_px", [26, 40, 64, 110])
+def test_regions_of_interest_are_as_accurate_as_the_whole_frame(side_px):
+    # a marker moving a few pixels a frame, detected in its region around the previous
+    # detection: as close to the truth as the whole-frame detection at the same scale
+    rng = np.random.default_rng(100 + side_px)
+    H = random_homography(rng, side_px)
+    frame, _ = warped_marker(11, H)
+    hints = detect_markers(frame, scale=1.0)
+    assert hints
+    for k in range(1, 6):
+        shift = np.array([[1, 0, 3.0 * k], [0, 1, -2.0 * k], [0, 0, 1.0]])
+        frame, truth = warped_marker(11, shift @ H)
+        roi = detect_in_regions(frame, hints)
+        whole = detect_markers(frame, scale=0.5, hints=hints)
+        assert roi is not None and [d.marker_id for d in roi] == [d.marker_id for d in whole] == [11]
+        err_roi = np.linalg.norm(roi[0].centre - _diagonal_centre(truth))
+        err_whole = np.linalg.norm(whole[0].centre - _diagonal_centre(truth))
+        assert err_roi < err_whole + 0.1, (err_roi, err_whole)
+        assert np.linalg.norm(roi[0].centre - whole[0].centre) < 0.15
+        assert roi[0].fully_visible
+        hints = roi
+
+
+def test_a_marker_that_jumps_is_found_in_the_same_frame(monkeypatch):
+    calls = _counting(monkeypatch)
+    perception = Perception(0, 1, (2,), PerceptionConfig(full_detection_every=0, search_every=100))
+    first = perception(synthetic({0: (100, 100)}))
+    assert first.target.outcome is Outcome.OK and len(calls) == 1  # the first frame searches everywhere
+    near = perception(synthetic({0: (106, 103)}))  # a few pixels: found in its region
+    assert near.target.outcome is Outcome.OK and len(calls) == 1
+    assert np.linalg.norm(near.target.observation.y_px - square_centre(106, 103)) < 0.3
+    far = perception(synthetic({0: (420, 300)}))  # left its region: the whole frame is searched at once
+    assert far.target.outcome is Outcome.OK and len(calls) == 2
+    assert np.linalg.norm(far.target.observation.y_px - square_centre(420, 300)) < 0.3
+
+
+def test_a_lost_marker_is_reported_lost_in_the_same_frame(monkeypatch):
+    calls = _counting(monkeypatch)
+    perception = Perception(0, 1, (2,), PerceptionConfig(full_detection_every=0, search_every=100))
+    assert perception(synthetic({0: (100, 100), 2: (400, 250)})).obstacles[0].outcome is Outcome.OK
+    result = perception(synthetic({0: (101, 100)}))  # the obstacle's marker is gone
+    assert result.obstacles[0].outcome is Outcome.LOST and result.target.outcome is Outcome.OK
+    assert [d.marker_id for d in result.detections] == [0] and len(calls) == 2
+    assert perception(synthetic({0: (102, 100)})).obstacles[0].outcome is Outcome.LOST
+
+
+@pytest.mark.parametrize("search_every", [1, 3, 5])
+def test_a_marker_that_appears_is_found_within_the_search_period(monkeypatch, search_every):
+    calls = _counting(monkeypatch)
+    perception = Perception(0, 1, (2,), PerceptionConfig(full_detection_every=0, search_every=search_every))
+    for k in range(2):  # tracked target, nothing else in view
+        assert perception(synthetic({0: (100 + k, 100)})).target.outcome is Outcome.OK
+    found_at = None
+    for k in range(2, 2 + search_every):
+        result = perception(synthetic({0: (100 + k, 100), 2: (400, 250)}))  # an obstacle enters the view
+        if result.obstacles[0].outcome is not Outcome.LOST:
+            found_at = k
+            break
+    assert found_at is not None and found_at - 2 < search_every
+    assert found_at % search_every == 0  # on the first periodic search of the whole frame
+    assert len(calls) == 1 + sum(1 for k in range(1, found_at + 1) if k % search_every == 0)
+
+
+def test_search_period_is_validated():
+    with pytest.raises(ValueError):
+        PerceptionConfig(search_every=0)

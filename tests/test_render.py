@@ -98,21 +98,3 @@ def test_out_of_range_depth_is_nan(setup):
     # the far plane: reversed-Z buffer value 0 means nothing was hit
     assert np.isnan(renderer._metric_depth(np.zeros((2, 2), np.float32))).all()
     assert mujoco.mjtDepthMap.mjDEPTH_ZEROFAR is not None
-
-
-def test_bench_sim_reports_the_closed_loop(capsys):
-    import json
-
-    from sim.bench import bench_sim, main
-
-    report = bench_sim(n_frames=12)
-    for key in ("realtime_factor", "render_ms", "perception_ms", "control_ms", "physics_ms"):
-        assert report[key] > 0, key
-    assert 0 < report["beyond_render_fraction"] < 1
-    assert report["frames"] == 12 and report["resolution"] == "640x480"
-    assert report["simulated_s"] == pytest.approx(12 / 30.0, abs=1e-9)  # 500 Hz steps, 30 Hz frames
-    assert report["frames_with_target"] == 12  # the object's marker is in view from the start
-    assert report["refused_steps"] == 0
-    assert main(["--frames", "3", "--start", "obstacles"]) == 0
-    printed = json.loads(capsys.readouterr().out)
-    assert printed["frames"] == 3 and printed["obstacles_visible_mean"] >= 2

@@ -80,6 +80,12 @@ class PerceptionConfig:
     #: :class:`Perception` detects at full resolution every this many frames (0: never),
     #: to find markers too small for the scaled detection; in between it tracks them
     full_detection_every: int = 10
+    #: :class:`Perception` searches the whole frame (at ``detection_scale``) every this many
+    #: frames (1: every frame); in between it detects the previous frame's markers in
+    #: regions of interest around them (:func:`detect_in_regions`), and searches the whole
+    #: frame at once when one of them is not found there. A marker that enters the view
+    #: is found within this many frames
+    search_every: int = 3
     #: a marker corner closer than this to the image border makes it PARTLY_VISIBLE [px].
     #: A marker actually cut by the border is not detected at all (OpenCV rejects
     #: candidates within 3 px of it), so it is LOST; one that hugs the border is flagged.
@@ -108,6 +114,8 @@ class PerceptionConfig:
             raise ValueError(f"detection_scale must be in (0, 1], got {self.detection_scale}")
         if self.full_detection_every < 0:
             raise ValueError(f"full_detection_every must be >= 0, got {self.full_detection_every}")
+        if self.search_every < 1:
+            raise ValueError(f"search_every must be >= 1, got {self.search_every}")
         if self.segmentation_stride < 1 or self.plane_stride < 1 or self.plane_iterations < 1:
             raise ValueError("segmentation_stride, plane_stride and plane_iterations must be >= 1")
 
@@ -237,6 +245,16 @@ def _detector(kind: str = "full") -> Any:
     crop detector thresholds with 13 and 23 px. A 3 px window is the expensive one: it
     makes a contour of nearly every bit, and every contour is a candidate to identify.
     """
+    return cv2.aruco.ArucoDetector(_dictionary(), _detector_parameters(kind))
+
+
+@lru_cache(maxsize=1)
+def _dictionary() -> Any:
+    return cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARY)
+
+
+def _detector_parameters(kind: str) -> Any:
+    """The parameters of :func:`_detector` (a new object)."""
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     params.cornerRefinementWinSize = 4
@@ -245,8 +263,23 @@ def _detector(kind: str = "full") -> Any:
         params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax = 5, 15
     elif kind == "crop":
         params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax = 13, 23
-    dictionary = cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARY)
-    return cv2.aruco.ArucoDetector(dictionary, params)
+    return params
+
+
+def _region_detector(kind: str, min_perimeter_px: float, image_size_px: int) -> Any:
+    """:func:`_detector` (``"scaled"`` or ``"crop"``) for a region of interest of ``image_size_px``.
+
+    Candidates shorter than ``min_perimeter_px`` (at the region's resolution) are not
+    examined: OpenCV's default minimum is relative to the image's size, which in a small
+    region lets every bit of a marker become a candidate to identify, and they, not the
+    pixels, cost the time. (A detector costs microseconds to make.)
+    """
+    params = _detector_parameters(kind)
+    params.adaptiveThreshWinSizeMin = params.adaptiveThreshWinSizeMax
+    params.minMarkerPerimeterRate = min(
+        max(min_perimeter_px / image_size_px, params.minMarkerPerimeterRate), params.maxMarkerPerimeterRate
+    )
+    return cv2.aruco.ArucoDetector(_dictionary(), params)
 
 
 def _module_px(quad: np.ndarray) -> float:
@@ -321,6 +354,14 @@ def detect_markers(
     gray = cv2.cvtColor(np.asarray(frame.color), cv2.COLOR_RGB2GRAY)
     h, w = gray.shape
     found = _detect_full(gray) if scale >= 1.0 else _detect_scaled(gray, scale, hints)
+    return _detections(found, (h, w), border_px)
+
+
+def _detections(
+    found: Sequence[tuple[int, np.ndarray]], shape: tuple[int, int], border_px: float
+) -> list[MarkerDetection]:
+    """:class:`MarkerDetection` objects of (id, corners) in an image of ``shape``, by increasing id."""
+    h, w = shape
     out = []
     for marker_id, c in found:
         inside = (
@@ -333,11 +374,90 @@ def detect_markers(
     return sorted(out, key=lambda d: (d.marker_id, d.centre[1], d.centre[0]))
 
 
+#: a tracked marker is looked for this far around where it was [px], at least (else half its side)
+_ROI_MIN_SLACK_PX = 16.0
+#: margin of a region of interest for the scaled detector beyond where the marker may be
+#: [px]: half its largest threshold window (15 px there, 30 px here), the refinement
+#: window and the border distance
+_ROI_SCALED_MARGIN_PX = 32
+
+
+def detect_in_regions(
+    frame: Frame,
+    hints: Sequence[MarkerDetection],
+    border_px: float = PerceptionConfig.border_px,
+    scale: float = PerceptionConfig.detection_scale,
+) -> list[MarkerDetection] | None:
+    """The ``hints`` (the previous frame's markers) detected again near where they were, or None.
+
+    Each marker is looked for in a region of interest: its bounding box grown by half
+    its side (at least ``_ROI_MIN_SLACK_PX``), where it may have moved since, plus the
+    margin its detector needs. Only that region is converted to grey and searched, the
+    way :func:`detect_markers` searches the whole image: at ``scale`` with the corners
+    refined at full resolution, or at full resolution for markers with fine bits (the
+    crop detector, as for :func:`detect_markers`' hints). The region's origin and size
+    are multiples of ``1/scale`` pixels, so its scaled pixels are those of the whole
+    image's. Markers found there whose centre lies in a region are returned, each once.
+
+    None when some hint is not found in its region (it moved farther, left the view or
+    is occluded): the caller then searches the whole frame. Markers that were not in
+    ``hints`` are found only if they lie in some region: the caller searches the whole
+    frame periodically for new ones.
+    """
+    color = np.asarray(frame.color)
+    h, w = color.shape[:2]
+    inv = 1.0 / scale
+    align = round(inv) if scale < 1.0 and abs(inv - round(inv)) < 1e-9 else 1
+    m = _MIN_DISTANCE_TO_BORDER_PX
+    found: list[tuple[int, np.ndarray]] = []
+    for hint in hints:
+        module = _module_px(hint.corners)
+        slack = max(0.5 * module * _MARKER_MODULES, _ROI_MIN_SLACK_PX)
+        lo, hi = hint.corners.min(axis=0) - slack, hint.corners.max(axis=0) + slack
+
+        def within(q: np.ndarray, lo: np.ndarray = lo, hi: np.ndarray = hi) -> bool:
+            centre = q.mean(axis=0)
+            return bool(((centre >= lo) & (centre <= hi)).all())
+
+        if any(i == hint.marker_id and within(q) for i, q in found):
+            continue  # found in another marker's region
+        fine = scale >= 1.0 or module * scale < _EXACT_MODULE_PX
+        margin = _CROP_MARGIN_PX if fine else _ROI_SCALED_MARGIN_PX
+        u0 = max(math.floor(lo[0]) - margin, 0) // align * align
+        v0 = max(math.floor(lo[1]) - margin, 0) // align * align
+        u1 = min(-(-(math.ceil(hi[0]) + margin + 1 - u0) // align) * align + u0, w)
+        v1 = min(-(-(math.ceil(hi[1]) + margin + 1 - v0) // align) * align + v0, h)
+        if u1 - u0 < 8 or v1 - v0 < 8:
+            return None
+        gray = cv2.cvtColor(color[v0:v1, u0:u1], cv2.COLOR_RGB2GRAY)
+        # candidates under half the marker's perimeter are not it (nor did it halve in a frame)
+        perimeter = 0.5 * 4 * _MARKER_MODULES * module
+        if fine:
+            detector = _region_detector("crop", perimeter, max(u1 - u0, v1 - v0))
+            crop = _detect_full(gray, detector=detector)
+            quads = _refine_corners(gray, [q for _, q in crop], scale)
+            crop = [(i, q) for (i, _), q in zip(crop, quads, strict=True)]
+        else:
+            size = max(round((u1 - u0) * scale), round((v1 - v0) * scale))
+            crop = _detect_scaled(gray, scale, (), _region_detector("scaled", perimeter * scale, size))
+        offset = np.array([u0, v0], dtype=float)
+        for i, q in crop:
+            q = q + offset
+            qlo, qhi = q.min(axis=0), q.max(axis=0)
+            if qlo[0] < m or qlo[1] < m or qhi[0] > w - 1 - m or qhi[1] > h - 1 - m or not within(q):
+                continue
+            if not any(j == i and np.abs(p.mean(axis=0) - q.mean(axis=0)).max() < 1.0 for j, p in found):
+                found.append((i, q))
+        if not any(i == hint.marker_id and within(q) for i, q in found):
+            return None
+    return _detections(found, (h, w), border_px)
+
+
 def _detect_full(
-    gray: np.ndarray, offset: tuple[int, int] = (0, 0), kind: str = "full"
+    gray: np.ndarray, offset: tuple[int, int] = (0, 0), kind: str = "full", detector: Any = None
 ) -> list[tuple[int, np.ndarray]]:
     """(id, corners (4, 2) [px]) of the markers OpenCV finds in ``gray`` (at ``offset`` in the image)."""
-    corners, ids, _ = _detector(kind).detectMarkers(gray)
+    corners, ids, _ = (detector if detector is not None else _detector(kind)).detectMarkers(gray)
     if ids is None:
         return []
     quads = (c.reshape(4, 2).astype(float) + offset for c in corners)
@@ -345,13 +465,13 @@ def _detect_full(
 
 
 def _detect_scaled(
-    gray: np.ndarray, scale: float, hints: Sequence[MarkerDetection]
+    gray: np.ndarray, scale: float, hints: Sequence[MarkerDetection], detector: Any = None
 ) -> list[tuple[int, np.ndarray]]:
     """The scaled detection of :func:`detect_markers` (``scale`` < 1)."""
     h, w = gray.shape
     size = (max(round(w * scale), 1), max(round(h * scale), 1))
     small = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
-    corners, ids, rejected = _detector("scaled").detectMarkers(small)
+    corners, ids, rejected = (detector if detector is not None else _detector("scaled")).detectMarkers(small)
     factor = np.array([w / size[0], h / size[1]])
     m = _MIN_DISTANCE_TO_BORDER_PX
 
@@ -488,44 +608,45 @@ def fit_support_plane(
     Deterministic (fixed draws). None when no plane holds ``plane_min_inlier_fraction``
     of the valid grid pixels. A grid pixel of depth z is an inlier of the plane w (the
     plane's inverse depth there) when |1/w − z| < tol, that is when
-    w (z − tol) < 1 < w (z + tol) (which implies w > 0): two matrix products score all
-    hypotheses at once, without a division.
+    |w z − 1| < tol w (which implies w > 0): one matrix product scores all hypotheses at
+    once, without a division.
     """
     cfg = config or PerceptionConfig()
     s = cfg.plane_stride
     grid = np.asarray(frame.depth_m)[s // 2 :: s, s // 2 :: s]
-    vv, uu = np.nonzero(np.isfinite(grid))
-    n = vv.size
+    valid = np.isfinite(grid)
+    z = grid[valid].astype(float)
+    n = z.size
     if n < 16:
         return None
-    z = grid[vv, uu].astype(float)
     # pixel coordinates scaled to [0, 1) for the conditioning of the normal equations
     su, sv = 1.0 / frame.width, 1.0 / frame.height
-    A = np.empty((n, 3))
-    A[:, 0] = (uu * s + s // 2) * su
-    A[:, 1] = (vv * s + s // 2) * sv
-    A[:, 2] = 1.0
+    A = _plane_grid(frame.height, frame.width, s)[valid.ravel()]
     w = 1.0 / z
-    A_near = A * (z - cfg.plane_tolerance_m)[:, None]
-    A_far = A * (z + cfg.plane_tolerance_m)[:, None]
+    tol = cfg.plane_tolerance_m
+
+    def inliers(sol: np.ndarray) -> np.ndarray:
+        # |1/w − z| < tol with w = A sol ⇔ |w z − 1| < tol w (false where w ≤ 0)
+        ws = A @ sol
+        return np.asarray(np.abs(ws * z - 1.0) < tol * ws)
 
     def refit(mask: np.ndarray) -> InverseDepthPlane | None:
         # least squares in inverse depth on the inliers, then the refined plane's inliers
         sel = A[mask]
         sol = np.linalg.solve(sel.T @ sel, sel.T @ w[mask])
-        fraction = np.count_nonzero((A_near @ sol < 1.0) & (A_far @ sol > 1.0)) / n
+        fraction = np.count_nonzero(inliers(sol)) / n
         if fraction < cfg.plane_min_inlier_fraction:
             return None
         return InverseDepthPlane(float(sol[0] * su), float(sol[1] * sv), float(sol[2]), float(fraction))
 
     if previous is not None:
         prev_w = A @ np.array([previous.a / su, previous.b / sv, previous.c])
-        wide = _TRACK_TOLERANCE_SCALE * cfg.plane_tolerance_m
+        wide = _TRACK_TOLERANCE_SCALE * tol
         near = np.abs(1.0 - prev_w * z) < wide * prev_w  # |1/w − z| < wide, w > 0
         if np.count_nonzero(near) >= 16:
             sel = A[near]
             sol = np.linalg.solve(sel.T @ sel, sel.T @ w[near])
-            tracked = refit((A_near @ sol < 1.0) & (A_far @ sol > 1.0))  # on the plain inliers
+            tracked = refit(inliers(sol))  # on the plain inliers
             if tracked is not None and tracked.inlier_fraction >= previous.inlier_fraction - _TRACK_MAX_DROP:
                 return tracked
     picks = (_ransac_draws(cfg.plane_iterations) * n).astype(np.intp)  # (k, 3)
@@ -536,9 +657,24 @@ def fit_support_plane(
     coeffs = np.linalg.solve(M[ok], w[picks[ok]][..., None])[..., 0].T  # (3, k)
     # hypotheses scored on an evenly spread subset of the grid pixels
     sub = slice(None, None, max(1, n // _RANSAC_SCORING_POINTS))
-    score = ((A_near[sub] @ coeffs < 1.0) & (A_far[sub] @ coeffs > 1.0)).sum(axis=0)
+    W = A[sub] @ coeffs
+    score = (np.abs(W * z[sub, None] - 1.0) < tol * W).sum(axis=0)
     best = coeffs[:, int(np.argmax(score))]
-    return refit((A_near @ best < 1.0) & (A_far @ best > 1.0))
+    return refit(inliers(best))
+
+
+@lru_cache(maxsize=8)
+def _plane_grid(height: int, width: int, s: int) -> np.ndarray:
+    """(u/width, v/height, 1) of the plane grid's pixels (rows of ``depth[s//2::s, s//2::s]``), read-only."""
+    v = (np.arange(s // 2, height, s) + 0.0) / height
+    u = (np.arange(s // 2, width, s) + 0.0) / width
+    grid = np.empty((v.size, u.size, 3))
+    grid[..., 0] = u[None, :]
+    grid[..., 1] = v[:, None]
+    grid[..., 2] = 1.0
+    out = grid.reshape(-1, 3)
+    out.flags.writeable = False
+    return out
 
 
 def foreground_mask(
@@ -554,21 +690,34 @@ def foreground_mask(
     s = cfg.segmentation_stride
     full = np.asarray(frame.depth_m)
     gh, gw = -(-full.shape[0] // s), -(-full.shape[1] // s)
+    return _foreground_window(full, plane, s, cfg.height_margin_m, (0, gh), (0, gw))
+
+
+def _foreground_window(
+    full: np.ndarray, plane: InverseDepthPlane, s: int, margin_m: float,
+    rows: tuple[int, int], cols: tuple[int, int],
+) -> np.ndarray:
+    """:func:`foreground_mask` over grid rows ``rows`` and columns ``cols`` ([start, stop)).
+
+    The same float32 operations on the same values as for the whole grid, so a window
+    of the whole grid's mask, bit for bit.
+    """
+    (r0, r1), (c0, c1) = rows, cols
     t: np.ndarray
-    if gh * s == full.shape[0] and gw * s == full.shape[1]:
+    if (r0, c0) == (0, 0) and r1 * s == full.shape[0] and c1 * s == full.shape[1]:
         # = full[::s, ::s], contiguous
-        t = np.asarray(cv2.resize(full, (gw, gh), interpolation=cv2.INTER_NEAREST), np.float32)
+        t = np.asarray(cv2.resize(full, (c1, r1), interpolation=cv2.INTER_NEAREST), np.float32)
     else:
-        t = full[::s, ::s].astype(np.float32)
+        t = full[r0 * s : r1 * s : s, c0 * s : c1 * s : s].astype(np.float32)
     a, b, c = np.float32(plane.a), np.float32(plane.b), np.float32(plane.c)
-    w = (a * (np.arange(gw, dtype=np.float32) * s))[None, :] + (
-        b * (np.arange(gh, dtype=np.float32) * s) + c
+    w = (a * (np.arange(c0, c1, dtype=np.float32) * s))[None, :] + (
+        b * (np.arange(r0, r1, dtype=np.float32) * s) + c
     )[:, None]
-    t += np.float32(cfg.height_margin_m)
+    t += np.float32(margin_m)
     t *= w
     with np.errstate(invalid="ignore"):
         mask = t < 1.0
-    corners_w = plane.c + plane.a * np.array([0, (gw - 1) * s]) + plane.b * np.array([[0], [(gh - 1) * s]])
+    corners_w = plane.c + plane.a * np.array([c0, c1 - 1]) * s + plane.b * np.array([[r0], [r1 - 1]]) * s
     if not (corners_w > 0).all():
         mask &= w > 0
     return mask
@@ -608,6 +757,43 @@ def _region_at(foreground: np.ndarray, row: int, col: int) -> _GridRegion | None
     return _GridRegion(padded, y, x, int(n))
 
 
+#: the first window of :func:`_region_near` around an obstacle's marker, in plate radii
+_REGION_WINDOW_PLATE_RADII = 4.0
+
+
+def _region_near(
+    frame: Frame, plane: InverseDepthPlane, row: int, col: int, plate_radius_px: float,
+    cfg: PerceptionConfig,
+) -> _GridRegion | None:
+    """:func:`_region_at` of the frame's :func:`foreground_mask`, segmenting only around the region.
+
+    The foreground is computed on a window of the grid about (row, col),
+    ``_REGION_WINDOW_PLATE_RADII`` plate radii a side; while the region found there
+    reaches an edge of the window that is not the grid's, the window doubles. A region
+    that reaches no such edge is the whole mask's (8-connected: it cannot continue past
+    a window edge it does not touch), so the result is :func:`_region_at`'s.
+    """
+    s = cfg.segmentation_stride
+    depth = np.asarray(frame.depth_m)
+    gh, gw = -(-depth.shape[0] // s), -(-depth.shape[1] // s)
+    half = max(math.ceil(_REGION_WINDOW_PLATE_RADII * plate_radius_px / s), 8)
+    while True:
+        r0, r1 = max(row - half, 0), min(row + half + 1, gh)
+        c0, c1 = max(col - half, 0), min(col + half + 1, gw)
+        window = _foreground_window(depth, plane, s, cfg.height_margin_m, (r0, r1), (c0, c1))
+        region = _region_at(window, row - r0, col - c0)
+        if region is None:
+            return None
+        rows, cols = region.cells.shape
+        open_edge = (
+            (region.row0 == 0 and r0 > 0) or (region.col0 == 0 and c0 > 0)
+            or (region.row0 + rows == r1 - r0 and r1 < gh) or (region.col0 + cols == c1 - c0 and c1 < gw)
+        )
+        if not open_edge:
+            return region._replace(row0=region.row0 + r0, col0=region.col0 + c0)
+        half *= 2
+
+
 def obstacle_observation(
     frame: Frame,
     detection: MarkerDetection,
@@ -619,8 +805,9 @@ def obstacle_observation(
     """y_O, r_O and ᶜz_O of the obstacle that carries ``detection``, or MISSING_DEPTH.
 
     ``plane`` is the support plane (fitted here if None; pass the frame's once for many
-    obstacles), ``foreground`` the frame's :func:`foreground_mask` (computed here if
-    None and there is a plane). The region is the one at the grid cell of the marker's
+    obstacles), ``foreground`` the frame's :func:`foreground_mask` (if None and there is
+    a plane, the foreground is segmented only around the region, :func:`_region_near`:
+    the same region). The region is the one at the grid cell of the marker's
     centre; when that cell is not foreground (or there is no plane) it is the marker's
     plate, scaled.
     """
@@ -629,13 +816,17 @@ def obstacle_observation(
         plane = fit_support_plane(frame, cfg)
     s = cfg.segmentation_stride
     plate = detection.centre + PLATE_TO_TAG * (detection.corners - detection.centre)
-    if foreground is None and plane is not None:
-        foreground = foreground_mask(frame, plane, cfg)
     region: _GridRegion | None = None
     if foreground is not None:
         col = min(max(round(detection.centre[0] / s), 0), foreground.shape[1] - 1)
         row = min(max(round(detection.centre[1] / s), 0), foreground.shape[0] - 1)
         region = _region_at(foreground, row, col)
+    elif plane is not None:
+        gh, gw = -(-frame.height // s), -(-frame.width // s)
+        col = min(max(round(detection.centre[0] / s), 0), gw - 1)
+        row = min(max(round(detection.centre[1] / s), 0), gh - 1)
+        radius = float(np.max(np.linalg.norm(plate - detection.centre, axis=1)))
+        region = _region_near(frame, plane, row, col, radius, cfg)
     h, w = frame.height, frame.width
     depth = np.asarray(frame.depth_m)
     if region is not None:
@@ -707,11 +898,16 @@ def foreground_labels(
 class Perception:
     """Per-frame perception for configured marker ids (target, place, obstacles).
 
-    Markers are detected at ``config.detection_scale``, and at full resolution every
-    ``config.full_detection_every`` frames (the first included); in between, the
-    markers of the previous frame are looked for at full resolution where the scaled
-    detection misses them (:func:`detect_markers`' ``hints``), so a marker too small
-    for the scaled detection stays tracked once seen. The support plane is tracked
+    Markers are detected at full resolution every ``config.full_detection_every``
+    frames (the first included), and in the whole frame at ``config.detection_scale``
+    every ``config.search_every`` frames; there the markers of the previous frame are
+    looked for at full resolution where the scaled detection misses them
+    (:func:`detect_markers`' ``hints``), so a marker too small for the scaled detection
+    stays tracked once seen. On the other frames only regions of interest around the
+    previous frame's markers are searched (:func:`detect_in_regions`), and the whole
+    frame as well when one of them is not found there: a marker that moved far, or
+    left the view, is found or reported LOST in the same frame, and one that enters the
+    view is found within ``search_every`` frames. The support plane is tracked
     from the previous frame's (:func:`fit_support_plane`), by RANSAC on those
     full-resolution frames and whenever tracking fails. Call :meth:`reset` between
     unrelated frame sequences.
@@ -741,19 +937,22 @@ class Perception:
     def __call__(self, frame: Frame) -> PerceptionResult:
         """Detect, measure and classify every configured marker in ``frame``."""
         cfg = self.config
-        every = cfg.full_detection_every
-        fresh = every > 0 and self._frames % every == 0  # full resolution, plane by RANSAC
-        scale = 1.0 if fresh else cfg.detection_scale
+        k = self._frames
         self._frames += 1
-        detections = detect_markers(frame, cfg.border_px, scale, self._hints)
+        every = cfg.full_detection_every
+        fresh = every > 0 and k % every == 0  # full resolution, plane by RANSAC
+        detections: list[MarkerDetection] | None = None
+        if fresh:
+            detections = detect_markers(frame, cfg.border_px, 1.0)
+        elif self._hints and k % cfg.search_every:
+            detections = detect_in_regions(frame, self._hints, cfg.border_px, cfg.detection_scale)
+        if detections is None:  # a search of the whole frame (periodic, or a tracked marker not found)
+            detections = detect_markers(frame, cfg.border_px, cfg.detection_scale, self._hints)
         self._hints = detections
         by_id = {d.marker_id: d for d in detections}
         plane: InverseDepthPlane | None = None
-        foreground: np.ndarray | None = None
         if any(i in by_id for i in self.obstacle_ids):
             plane = fit_support_plane(frame, cfg, None if fresh else self._plane)
-            if plane is not None:
-                foreground = foreground_mask(frame, plane, cfg)
         self._plane = plane
         obstacles = []
         for marker_id in self.obstacle_ids:
@@ -761,7 +960,7 @@ class Perception:
             if det is None:
                 obstacles.append(ObstacleResult(marker_id, Outcome.LOST))
                 continue
-            obs = obstacle_observation(frame, det, plane=plane, foreground=foreground, config=cfg)
+            obs = obstacle_observation(frame, det, plane=plane, config=cfg)
             if isinstance(obs, Outcome):
                 obstacles.append(ObstacleResult(marker_id, obs, det))
             else:
