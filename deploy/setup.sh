@@ -7,9 +7,10 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 extras=""
+dev=0
 for arg in "$@"; do
   case "$arg" in
-    --dev) extras="[dev]" ;;
+    --dev) extras="[dev]"; dev=1 ;;
     *) echo "setup.sh: unknown option '$arg' (known: --dev)" >&2; exit 2 ;;
   esac
 done
@@ -17,6 +18,10 @@ done
 # Debian packages: venv and headers for Python, libusb for pyrealsense2, EGL/Mesa for
 # MuJoCo's headless CPU rendering.
 debs=(python3 python3-venv python3-dev libusb-1.0-0 libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libgles2)
+# With --dev: Debian's Chromium for the dashboard's browser tests (Playwright drives
+# /usr/bin/chromium; it never downloads a browser of its own) and a font to render text.
+dev_debs=(chromium fonts-dejavu-core)
+if [ "$dev" -eq 1 ]; then debs+=("${dev_debs[@]}"); fi
 missing=()
 if command -v dpkg-query >/dev/null 2>&1; then
   for p in "${debs[@]}"; do
