@@ -57,6 +57,9 @@ from vscbf_service.jsonable import jsonable
 from vscbf_service.kinematics import UR3Kinematics
 
 ARMS = ("exact", "paper", "off", "ibvs")
+#: the extra run of every trial that decides whether an obstacle blocks the way: the ``off``
+#: arm with the obstacles' collisions disabled, its true clearance measured every physics step
+SWEEP = "sweep"
 #: where the (unused) object stands in the campaign's scenes [m], out of every view
 OBJECT_PARKED_XY_M = (0.5, 0.2)
 #: fingertip centre in the tool0 frame [m] (the finger pads end 0.10 m along tool z)
@@ -482,13 +485,32 @@ class TrialJob:
     record_dir: Path | None = None
 
 
+class _SweptClearance:
+    """The least true clearance to each obstacle over every physics step [m]."""
+
+    def __init__(self, monitor: Any, n_obstacles: int):
+        self.monitor = monitor
+        self.min_m = [math.inf] * n_obstacles
+
+    def __call__(self, data: Any) -> None:
+        per = self.monitor(data).per_obstacle_m
+        self.min_m = [min(a, b) for a, b in zip(self.min_m, per, strict=True)]
+
+
 def run_trial_arm(job: TrialJob) -> dict[str, Any]:
-    """Run one trial for one arm; returns its JSON-ready result."""
+    """Run one trial for one arm (or the :data:`SWEEP`); returns its JSON-ready result.
+
+    The sweep runs the ``off`` arm with the obstacles' collisions disabled (nothing
+    deflects it; the camera still sees them, and ``off`` ignores them) and measures the
+    true clearance of the robot's end to each obstacle after every physics step: an
+    obstacle *blocks the way* when the unfiltered arm's swept gripper, camera and flange
+    reach it (clearance ≤ 0). Ground-truth geometry, not any arm's contacts.
+    """
     from sim.experiment import RECORD_FILE, ClosedLoop, ExperimentSettings, with_mode
 
     trial, arm, s = job.trial, job.arm, job.settings
     full = campaign_config(job.config, s)
-    cfg = scaled_config(with_mode(full, "off" if arm == "ibvs" else arm), s.scale)
+    cfg = scaled_config(with_mode(full, "off" if arm in ("ibvs", SWEEP) else arm), s.scale)
     camera = _scaled_camera(trial.camera, s.scale)
     size = (cfg.camera.width_px, cfg.camera.height_px)
     f_r = render_focal_px(camera, size)
@@ -504,6 +526,16 @@ def run_trial_arm(job: TrialJob) -> dict[str, Any]:
     )
     loop = ClosedLoop(cfg, spec, settings=settings, frame_filter=distort, record_path=record,
                       noise=pixel_noise(s.pixel_noise_px * s.scale, size, rng), camera=camera)
+    swept: _SweptClearance | None = None
+    if arm == SWEEP:
+        # after the monitors took their geoms: no contact with an obstacle from now on
+        model = loop.model
+        bodies = {model.body(o.name).id for o in spec.obstacles}
+        for g in range(model.ngeom):
+            if model.geom_bodyid[g] in bodies:
+                model.geom_contype[g] = model.geom_conaffinity[g] = 0
+        swept = _SweptClearance(loop.clearance, len(spec.obstacles))
+        loop.on_step = swept
     controller = None
     if arm == "ibvs":
         limits = np.array(cfg.robot.operating_speed_limits_rad_s)
@@ -519,8 +551,22 @@ def run_trial_arm(job: TrialJob) -> dict[str, Any]:
     finally:
         loop.close()
     st = loop.stats
+    events = loop.contacts.events
+    extra: dict[str, Any] = {}
+    if swept is not None:
+        extra = {
+            "swept_clearance_m": dict(zip((o.name for o in spec.obstacles), swept.min_m, strict=True)),
+            "blocked_by": [o.name for o, c in zip(spec.obstacles, swept.min_m, strict=True) if c <= 0.0],
+        }
     return {
         "trial": trial.index, "arm": arm, "blocking": trial.blocking,
+        "blocker_placed": trial.blocking,
+        **extra,
+        "contacts": [dataclasses.asdict(e) for e in events],
+        # collisions with an obstacle that had an h_i in the cycle before: inside the
+        # paper's assumptions (in the image, beyond the blind range); without: outside them
+        "collisions_with_h": sum(e.h is not None for e in events),
+        "collisions_without_h": sum(e.h is None for e in events),
         "converged": servo.converged,
         "final_pixel_error_px": servo.final_error_px / s.scale,
         "time_to_goal_s": servo.time_to_goal_s,
@@ -556,7 +602,7 @@ def run_campaign(
     cfg = preset_config(preset)
     base = load_scene("paper")
     trial_list = [make_trial(cfg, base, i, seed, s) for i in range(trials)]
-    work = [TrialJob(t, arm, s, cfg) for t in trial_list for arm in arms]
+    work = [TrialJob(t, arm, s, cfg) for t in trial_list for arm in (*arms, SWEEP)]
     jobs = jobs or min(2, os.cpu_count() or 1)
     results: list[dict[str, Any]] = []
     t0 = time.perf_counter()
@@ -574,7 +620,9 @@ def run_campaign(
                 results.append(result)
                 if progress:
                     _progress(len(results), len(work), t0)
-    results.sort(key=lambda r: (r["trial"], list(arms).index(r["arm"])))
+    order = [*arms, SWEEP]
+    results.sort(key=lambda r: (r["trial"], order.index(r["arm"])))
+    results = mark_blocked(results)
     table = summarize(results, arms, s, trials, seed)
     table["wall_time_s"] = time.perf_counter() - t0
     if out_dir is not None:
@@ -585,10 +633,29 @@ def run_campaign(
     return table
 
 
+def mark_blocked(results: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Set every run's ``blocking`` from its trial's :data:`SWEEP` (``blocked_by`` not empty).
+
+    Trials without a sweep keep ``blocking`` = a blocker was placed (``blocker_placed``).
+    """
+    blocked = {r["trial"]: bool(r["blocked_by"]) for r in results if r["arm"] == SWEEP}
+    out = []
+    for r in results:
+        r = dict(r)
+        if r["trial"] in blocked:
+            r["blocking"] = blocked[r["trial"]]
+        out.append(r)
+    return out
+
+
 def summarize(
     results: Sequence[dict[str, Any]], arms: Sequence[str], s: CampaignSettings, trials: int, seed: int
 ) -> dict[str, Any]:
-    """Per arm: success, collision, h < 0 and unprotected-contact rates, clearance, time to goal."""
+    """Per arm: success, collision, h < 0 and unprotected-contact rates, clearance, time to goal.
+
+    Blocked trials are those whose :data:`SWEEP` reached an obstacle (:func:`mark_blocked`);
+    collisions are split by whether the obstacle had an h_i in the cycle before the contact.
+    """
     per_arm = {}
     for arm in arms:
         rs = [r for r in results if r["arm"] == arm]
@@ -610,6 +677,14 @@ def summarize(
             "trials_contact_with_h_nonnegative": sum(
                 r["collisions"] > 0 and r["min_h"] >= 0 for r in rs
             ),
+            "blocked_trials_collided": sum(r["collisions"] > 0 for r in blocking),
+            "free_trials_collided": sum(r["collisions"] > 0 for r in free),
+            "collisions_with_h": sum(r.get("collisions_with_h", 0) for r in rs),
+            "collisions_without_h": sum(r.get("collisions_without_h", 0) for r in rs),
+            "trials_collision_with_h": sum(r.get("collisions_with_h", 0) > 0 for r in rs),
+            "trials_collision_only_without_h": sum(
+                r["collisions"] > 0 and r.get("collisions_with_h", 0) == 0 for r in rs
+            ),
             "min_clearance_m": min(clear) if clear else math.nan,
             "median_min_clearance_m": float(np.median(clear)) if clear else math.nan,
             "median_time_to_goal_s": float(np.median(times)) if times else math.nan,
@@ -617,6 +692,9 @@ def summarize(
     return {
         "trials": trials, "seed": seed,
         "blocking_trials": sum(r["blocking"] for r in results if r["arm"] == arms[0]),
+        "blocker_placed_trials": sum(
+            r.get("blocker_placed", r["blocking"]) for r in results if r["arm"] == arms[0]
+        ),
         "resolution_px": [round(640 * s.scale), round(480 * s.scale)],
         "note": (
             f"rendered at {round(640 * s.scale)}x{round(480 * s.scale)} with the intrinsics, y_xi, y_d2, "
@@ -637,21 +715,24 @@ def _num(x: float, digits: int) -> str:
 def markdown_table(table: dict[str, Any]) -> str:
     """The campaign table as Markdown."""
     lines = [
-        f"Campaign: {table['trials']} trials (seed {table['seed']}), {table['blocking_trials']} with a "
-        f"blocker on the unfiltered path; {table['note']}.",
+        f"Campaign: {table['trials']} trials (seed {table['seed']}); a blocker was placed on the "
+        f"predicted unfiltered path in {table['blocker_placed_trials']}, and an obstacle blocks the way "
+        f"(the unfiltered arm's swept gripper, camera and flange reach it) in {table['blocking_trials']}; "
+        f"{table['note']}.",
         "",
-        "| arm | success | collisions | collisions (blocked / free) | trials min h < 0 | "
-        "contact with h ≥ 0 | min clearance [m] | median min clearance [m] | median time to goal [s] |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| arm | success | collisions | blocked trials collided | free trials collided | trials min h < 0 | "
+        "collisions with h (in view) / without h | min clearance [m] | median min clearance [m] | "
+        "median time to goal [s] |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
+    nb = table["blocking_trials"]
+    nf = table["trials"] - nb
     for arm, a in table["arms"].items():
         lines.append(
             f"| {arm} | {_pct(a['success_rate'])} | {_pct(a['collision_rate'])} | "
-            f"{_pct(a['collision_rate_blocking'])} / {_pct(a['collision_rate_free'])} | "
-            f"{a['trials_min_h_below_0']} | {a['trials_contact_with_h_nonnegative']} | "
+            f"{a['blocked_trials_collided']} of {nb} | {a['free_trials_collided']} of {nf} | "
+            f"{a['trials_min_h_below_0']} | {a['collisions_with_h']} / {a['collisions_without_h']} | "
             f"{_num(a['min_clearance_m'], 4)} | {_num(a['median_min_clearance_m'], 4)} | "
             f"{_num(a['median_time_to_goal_s'], 2)} |"
         )
     return "\n".join(lines) + "\n"
-
-

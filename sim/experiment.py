@@ -121,12 +121,30 @@ def marker_point(sim: Simulation, which: str) -> np.ndarray:
 # --------------------------------------------------------------------------- contacts
 
 
+@dataclass
+class ContactEvent:
+    """The start of a collision episode, and what the controller knew of that obstacle then.
+
+    ``outcome`` is perception's outcome for the obstacle's marker in the cycle before the
+    contact (``lost``: not in the image; ``missing_depth``: seen without valid depth, as
+    inside the sensor's minimum range), ``h`` its h_i in that cycle (None: no h was
+    computed, the filter had nothing to act on), ``last_h_age_s`` how long before the
+    contact it last had an h_i [s] (None: never in this run).
+    """
+
+    t_s: float
+    obstacle: str
+    outcome: str = ""
+    h: float | None = None
+    last_h_age_s: float | None = None
+
+
 class ContactCounter:
     """Counts collisions: contact episodes between the robot's end (gripper, camera, flange) and obstacles.
 
     Called after every physics step. An episode starts when some robot–obstacle geom pair
     touches after at least ``gap_steps`` physics steps without any such contact (so the
-    chatter of one impact counts once).
+    chatter of one impact counts once); ``events`` holds one :class:`ContactEvent` per episode.
     """
 
     def __init__(self, model: mujoco.MjModel, spec: SceneSpec, gap_steps: int = 50):
@@ -135,7 +153,8 @@ class ContactCounter:
             return {g for g in range(model.ngeom) if model.geom_bodyid[g] == b}
 
         robot = set().union(*(geoms(b) for b in ROBOT_CLEARANCE_BODIES))
-        obstacles = set().union(*(geoms(o.name) for o in spec.obstacles))
+        self._obstacle_of = {g: o.name for o in spec.obstacles for g in geoms(o.name)}
+        obstacles = set(self._obstacle_of)
         # partners[g]: the geoms that make a robot–obstacle pair with geom g (either order);
         # plain sets and lists: a physics step has a handful of contacts, numpy's per-call
         # cost would exceed the lookups
@@ -147,19 +166,23 @@ class ContactCounter:
         self.gap_steps = gap_steps
         self.episodes = 0
         self.steps_in_contact = 0
+        self.events: list[ContactEvent] = []
         self._free_steps = gap_steps
 
     def __call__(self, data: mujoco.MjData) -> None:
         """Update from the contacts of the last physics step."""
         n = data.ncon
-        touching = False
+        touching: tuple[int, int] | None = None
         if n:
             partners = self._partners
-            touching = any(b in partners[a] for a, b in data.contact.geom[:n].tolist())
-        if touching:
+            touching = next(((a, b) for a, b in data.contact.geom[:n].tolist() if b in partners[a]), None)
+        if touching is not None:
             self.steps_in_contact += 1
             if self._free_steps >= self.gap_steps:
                 self.episodes += 1
+                a, b = touching
+                name = self._obstacle_of.get(a) or self._obstacle_of[b]
+                self.events.append(ContactEvent(float(data.time), name))
             self._free_steps = 0
         else:
             self._free_steps += 1
@@ -223,7 +246,8 @@ class ClosedLoop:
 
     ``frame_filter`` may alter each rendered frame before perception (depth noise and
     holes); ``noise`` may alter the measurements before the core (pixel noise);
-    ``camera`` is the true camera when the frames are remapped (default: the scene's).
+    ``camera`` is the true camera when the frames are remapped (default: the scene's);
+    ``on_step`` is called after every physics step (after the contact counter).
     """
 
     def __init__(
@@ -237,6 +261,7 @@ class ClosedLoop:
         frame_filter: FrameFilter | None = None,
         noise: MeasurementNoise | None = None,
         camera: cm.CameraTruth | None = None,
+        on_step: Callable[[mujoco.MjData], None] | None = None,
     ):
         self.cfg = cfg
         self.spec = spec
@@ -261,6 +286,8 @@ class ClosedLoop:
         self.frame_filter = frame_filter
         self.noise = noise
         self.stats = LoopStats()
+        self.on_step = on_step
+        self._last_h_s: dict[str, float] = {}
         self._t0_s = self.sim.time_s
         self._frames = 0
         self.last_frame: Frame | None = None
@@ -405,7 +432,7 @@ class ClosedLoop:
         # physics up to the next frame's time: 16 or 17 steps of 2 ms per 1/30 s frame
         self._frames += 1
         steps = max(1, round((self._t0_s + self._frames * self.dt - self.sim.time_s) / self.sim.dt))
-        self.robot.advance(steps * self.sim.dt, self.contacts)
+        self._note_contacts(result, step, steps)
         c3, t3 = time.process_time(), time.perf_counter()
         st.control_s.append(t1 - t0)
         st.diagnostics_s.append(t2 - t1)
@@ -414,6 +441,31 @@ class ClosedLoop:
         for stage, dc in (("control", c1 - c0), ("diagnostics", c2 - c1), ("physics", c3 - c2)):
             st.add_cpu(stage, dc)
         return CycleOutcome(result, target, step, clearance, dy)
+
+    def _note_contacts(self, result: PerceptionResult, step: ControlStep | None, steps: int) -> None:
+        """Advance the physics ``steps`` steps; annotate the contact episodes that start meanwhile."""
+        h = step.h if step is not None else {}
+        now = self.sim.time_s
+        for name in h:
+            self._last_h_s[name] = now
+        n_before = len(self.contacts.events)
+        on_step = self.on_step
+        if on_step is None:
+            self.robot.advance(steps * self.sim.dt, self.contacts)
+        else:
+            counter = self.contacts
+
+            def both(data: mujoco.MjData) -> None:
+                counter(data)
+                on_step(data)
+
+            self.robot.advance(steps * self.sim.dt, both)
+        outcomes = {self.obstacle_names[o.marker_id]: o.outcome.value for o in result.obstacles}
+        for event in self.contacts.events[n_before:]:
+            event.outcome = outcomes.get(event.obstacle, "")
+            event.h = h.get(event.obstacle)
+            seen = self._last_h_s.get(event.obstacle)
+            event.last_h_age_s = None if seen is None else event.t_s - seen
 
     def _account(
         self, phase: str, q: np.ndarray, target: PointMeasurement | None, y_d_px: np.ndarray | None,
