@@ -544,6 +544,35 @@ def test_a_client_waits_for_a_late_robot_and_finds_one_with_access_control_by_na
         assert dash.close(WAIT_S)
 
 
+def test_vscbf_dashboard_command_serves_until_sigterm():
+    import signal
+    import subprocess
+    import sys
+
+    with LiveRobot("ur3") as robot:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", "import sys; from vscbf_service.cli import main; sys.exit(main())",
+             "dashboard", "--connect", robot.endpoint, "--port", "0", "--zid", DASHBOARD_ZID],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            assert proc.stdout is not None
+            first = proc.stdout.readline()  # "vscbf dashboard: http://127.0.0.1:PORT/ (Zenoh peer, ...)"
+            assert first.startswith("vscbf dashboard: http://127.0.0.1:"), first
+            url = first.split()[2]
+            assert proc.stdout.readline().strip() == f"vscbf dashboard: Zenoh ID {DASHBOARD_ZID}"
+
+            def robots() -> list[dict[str, Any]]:
+                return list(json.loads(http(url + "api/poll")[1])["robots"])
+
+            assert wait_for(lambda: bool(robots()) and robots()[0]["age_s"] is not None)
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(WAIT_S) == 0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(WAIT_S)
+
+
 # --------------------------------------------------------------------------- the browser
 
 

@@ -51,8 +51,8 @@ class DashboardConfig:
     port: int = 8080
     #: never send commands, whatever the service allows
     read_only: bool = False
-    #: how often the page asks for news [s] (0.05 s: 20 Hz)
-    poll_period_s: float = 0.05
+    #: how often the page asks for news [s] (0.04 s: 25 Hz)
+    poll_period_s: float = 0.04
     #: how often each robot's status queryable is asked [s]
     status_period_s: float = 1.0
     #: how long one attempt to open the Zenoh session may take before it is retried [s]

@@ -12,7 +12,7 @@
 ``POST /api/watch``              ``{"robot": R}``: subscribe to a robot discovery cannot see
 ==============================  ==============================================================
 
-The page polls ``/api/poll`` every ``poll_period_s`` (20 Hz by default). Requests
+The page polls ``/api/poll`` every ``poll_period_s`` (25 Hz by default). Requests
 whose ``Host`` is not this machine are refused (DNS rebinding), and a command must be
 JSON from this origin (a page elsewhere cannot post one through the browser).
 """

@@ -1,4 +1,4 @@
-// vscbf dashboard page: polls /api/poll at the server's poll period (20 Hz by default),
+// vscbf dashboard page: polls /api/poll at the server's poll period (25 Hz by default),
 // keeps a bounded window of samples per plot, and redraws after every poll.
 "use strict";
 
@@ -12,7 +12,7 @@
   const SERVER_TIMEOUT_MS = 1000;
 
   const S = {
-    pollMs: 50, staleAfterS: 0.5, robot: null, generation: 0, cursor: -1, eventCursor: -1,
+    pollMs: 40, staleAfterS: 0.5, robot: null, generation: 0, cursor: -1, eventCursor: -1,
     windowS: 30, samples: [], imageIndex: -1, lastHistoryMs: 0, historyBusy: false,
     lastOkMs: 0, pollTimes: [], polls: 0, failures: 0, commands: { enabled: false, reason: "" },
     latest: null,
