@@ -62,6 +62,7 @@ def _cmd_bench_control(args: argparse.Namespace) -> int:
 
 #: modules that add subcommands of their own: each has ``register(subparsers)``
 _SUBCOMMAND_MODULES = (
+    "vscbf_service.run_cli",
     "sim.experiment_cli", "sim.mock_robot.cli", "drivers.camera.cli", "vscbf_service.report_cli",
     "vscbf_service.dashboard.cli",
 )

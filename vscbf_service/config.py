@@ -36,6 +36,8 @@ Vector = tuple[float, ...]
 Interval = tuple[float, float]
 Intervals = tuple[Interval, ...]
 Gain = tuple[tuple[float, ...], ...]
+IntList = tuple[int, ...]
+StrList = tuple[str, ...]
 
 _UR3_SPEED_LIMITS_RAD_S: Vector = (math.pi, math.pi, math.pi, 2 * math.pi, 2 * math.pi, 2 * math.pi)
 
@@ -415,11 +417,22 @@ class ServiceConfig:
     robot_state_timeout_s: float = 0.05
     #: how often the loop checks the robot, commands and signals between frames [s]
     health_poll_s: float = 0.004
+    #: how often the service uploads the control program again after it stopped itself
+    program_restarts: int = 3
+    #: a robot that cannot be commanded for this long ends the service (status 3) [s]
+    robot_recover_timeout_s: float = 10.0
     #: deceleration of every stop the service commands [rad/s²]
     stop_decel_rad_s2: float = 4.0
     #: stderr log lines: one JSON object per line (journald) or plain text
     log_format: Literal["json", "text"] = "json"
     log_level: Literal["debug", "info", "warning", "error"] = "info"
+    #: the markers (AprilTag 36h11 ids): the object, the place, the obstacles, and the
+    #: obstacles' names (in the same order; default obstacle_<id>). The sim camera takes
+    #: all of them from its scene.
+    object_marker_id: int = 0
+    place_marker_id: int = 1
+    obstacle_marker_ids: IntList = (2, 3, 4, 5)
+    obstacle_names: StrList = ()
 
     def _validate(self, ctx: _Context, key: str) -> None:
         for name in ("frame_timeout_s", "robot_state_timeout_s", "health_poll_s", "stop_decel_rad_s2",
@@ -430,6 +443,14 @@ class ServiceConfig:
             raise ctx.error(f"{key}.health_poll_s", f"must be <= 0.05 s, got {self.health_poll_s}")
         if self.camera == "replay" and not self.recording:
             raise ctx.error(f"{key}.recording", "camera = 'replay' needs a recording path")
+        ids = (self.object_marker_id, self.place_marker_id, *self.obstacle_marker_ids)
+        if len(set(ids)) != len(ids) or min(ids) < 0:
+            raise ctx.error(f"{key}.obstacle_marker_ids", f"marker ids must be distinct and >= 0, got {ids}")
+        if self.obstacle_names and len(self.obstacle_names) != len(self.obstacle_marker_ids):
+            raise ctx.error(
+                f"{key}.obstacle_names",
+                f"{len(self.obstacle_names)} names for {len(self.obstacle_marker_ids)} obstacle markers",
+            )
 
 
 @dataclass(frozen=True)
@@ -565,6 +586,14 @@ def _convert(hint: Any, f: dataclasses.Field[Any], value: Any, key: str, ctx: _C
         return tuple(_interval(v, f"{key}[{i}]", ctx) for i, v in enumerate(value))
     if hint == Gain:
         return _gain_value(value, f.metadata["size"], key, ctx)
+    if hint == IntList:
+        if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
+            raise ctx.error(key, f"must be a list of integers, got {value!r}")
+        return tuple(value)
+    if hint == StrList:
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise ctx.error(key, f"must be a list of strings, got {value!r}")
+        return tuple(value)
     if hint == Vector:
         n = f.metadata["length"]
         if not isinstance(value, list) or len(value) != n:

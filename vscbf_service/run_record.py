@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import json
 import math
+import queue
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -109,6 +111,82 @@ class RunRecorder:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.close()
+
+
+class BackgroundWriter:
+    """JSON lines appended to files by a thread of its own: the caller never touches the disk.
+
+    :meth:`write` queues ``(file name, object)``; the thread encodes (``_clean``, then
+    JSON), writes, and flushes every file at least every ``flush_period_s`` of wall time
+    [s], so a crash loses at most that much. The queue holds at most ``max_pending``
+    lines; beyond, lines are dropped and counted in :attr:`dropped` (a stalled disk must
+    not grow the service's memory without bound). :meth:`close` writes what is queued,
+    flushes and closes. An I/O error is kept in :attr:`error` and ends the thread.
+    """
+
+    def __init__(self, directory: str | Path, flush_period_s: float = 0.5, max_pending: int = 100_000):
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.flush_period_s = flush_period_s
+        self._q: queue.Queue[tuple[str, Any] | None] = queue.Queue(maxsize=max_pending)
+        self._files: dict[str, IO[str]] = {}
+        self.dropped = 0
+        self.written = 0
+        self.error: OSError | None = None
+        self._thread = threading.Thread(target=self._run, name="run-record", daemon=True)
+        self._thread.start()
+
+    def write(self, name: str, obj: Any) -> bool:
+        """Queue one line for ``directory/name``; False if it was dropped (queue full, closed)."""
+        try:
+            self._q.put_nowait((name, obj))
+            return True
+        except queue.Full:
+            self.dropped += 1
+            return False
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Write what is queued, flush and close every file (waits at most ``timeout_s``)."""
+        if not self._thread.is_alive():
+            return
+        self._q.put(None)
+        self._thread.join(timeout_s)
+
+    def _file(self, name: str) -> IO[str]:
+        fh = self._files.get(name)
+        if fh is None:
+            fh = self._files[name] = open(self.directory / name, "a", encoding="utf-8")  # noqa: SIM115
+        return fh
+
+    def _run(self) -> None:
+        last_flush = time.monotonic()
+        try:
+            while True:
+                try:
+                    item = self._q.get(timeout=self.flush_period_s / 2)
+                except queue.Empty:
+                    item = ()  # type: ignore[assignment]
+                if item is None:
+                    break
+                if item:
+                    name, obj = item
+                    self._file(name).write(json.dumps(_clean(obj), separators=(",", ":")) + "\n")
+                    self.written += 1
+                now = time.monotonic()
+                if now - last_flush >= self.flush_period_s:
+                    for fh in self._files.values():
+                        fh.flush()
+                    last_flush = now
+        except OSError as error:
+            self.error = error
+        finally:
+            for fh in self._files.values():
+                try:
+                    fh.flush()
+                    fh.close()
+                except OSError as error:
+                    self.error = self.error or error
+            self._files.clear()
 
 
 @dataclass

@@ -102,6 +102,14 @@ class CameraSource(abc.ABC):
             count += 1
             yield frame
 
+    def warm_up(self) -> None:  # noqa: B027 - optional hook
+        """Do the slow first-frame work now, in the thread that will read (default: nothing).
+
+        A reader thread calls it after :meth:`start`, before the robot connects: e.g. the
+        MuJoCo source makes its GL context (bound to the calling thread) and renders once,
+        which would otherwise hold the interpreter long enough to starve the robot link.
+        """
+
     def stop(self) -> None:
         """Stop streaming (idempotent)."""
         if self._state is SourceState.STREAMING:

@@ -20,7 +20,14 @@ import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from drivers.robot import CommandLimits, CommandRefusedError, RobotInterface, RobotState
+from drivers.robot import (
+    CommandLimits,
+    CommandRefusedError,
+    RobotInterface,
+    RobotState,
+    RuntimeState,
+    check_decel,
+)
 from drivers.rtde import protocol
 from drivers.rtde.control_script import (
     Command,
@@ -44,6 +51,8 @@ if TYPE_CHECKING:  # the configuration (numpy) is not needed at run time
     from vscbf_service.config import VscbfConfig
 
 RTDE_PORT = 30004
+#: the name of the program :meth:`RTDEClient.stop_out_of_band` sends
+STOP_PROGRAM_NAME = "vscbf_stop"
 _log = logging.getLogger(__name__)
 _INT32_MAX = 2**31 - 1
 
@@ -277,7 +286,9 @@ class RTDEClient(RobotInterface):
         with self._lock:
             while True:
                 self._raise_if_failed()
-                if self._state is not None and self._state.program_running:
+                st = self._state
+                # the ready register outlives a stopped program: PLAYING tells it runs again
+                if st is not None and st.program_running and st.runtime_state == RuntimeState.PLAYING:
                     return
                 left = deadline - time.monotonic()
                 if left <= 0:
@@ -286,6 +297,23 @@ class RTDEClient(RobotInterface):
                         f" (output_int_register_{cfg.registers.ready} != 1)"
                     )
                 self._state_event.wait(left)
+
+    @property
+    def gripper_closed(self) -> bool:
+        """The gripper state last commanded (closed True)."""
+        return self._gripper_closed
+
+    def stop_out_of_band(self, decel_rad_s2: float = 4.0, timeout_s: float = 0.5) -> None:
+        """Stop the arm through the secondary interface, for when RTDE is gone.
+
+        Sends a URScript program that stops the joints (``stopj``): the controller runs a
+        new program at once, in place of the control program, so the arm stops even
+        when the RTDE link that carried the commands is down. Raises
+        RobotConnectionError when the secondary interface cannot be reached either.
+        """
+        decel = check_decel(decel_rad_s2, self.limits)
+        script = f"def {STOP_PROGRAM_NAME}():\n  stopj({decel:.4f})\nend\n"
+        send_script(self.config.host, script, self.config.secondary_port, timeout_s)
 
     @property
     def connection_error(self) -> RobotConnectionError | None:

@@ -60,6 +60,8 @@ class MockController:
         self.events: deque[str] = deque(maxlen=1000)
         self.ticks = 0
         self.time_s = 0.0
+        #: how many out-of-band stop programs (``def vscbf_stop(): stopj(a) end``) arrived
+        self.stop_programs = 0
 
     # ------------------------------------------------------------------ RTDE side
 
@@ -92,6 +94,12 @@ class MockController:
         """
         params = parse_control_script(text)
         with self.lock:
+            if params is None and _is_stop_program(text):
+                self._stop_program(f"stop program from {source}")
+                self.backend.set_velocity_target((0.0,) * 6, PROGRAM_STOP_DECEL_RAD_S2)
+                self._event(f"stop program from {source}: joints stopped")
+                self.stop_programs += 1
+                return False
             if params is None:
                 first = text.strip().splitlines()[0] if text.strip() else "(empty)"
                 self._unsupported(f"program from {source} not supported, not run: {first[:80]!r}")
@@ -278,3 +286,12 @@ class MockController:
     def _unsupported(self, message: str) -> None:
         _log.warning("mock controller: %s", message)
         self.unsupported.append(message)
+
+
+def _is_stop_program(text: str) -> bool:
+    """A program that only stops the joints: ``def <name>():`` then ``stopj(a)`` and ``end``."""
+    lines = [ln.strip() for ln in text.strip().splitlines() if ln.strip()]
+    return (
+        len(lines) == 3 and lines[0].startswith("def ") and lines[0].endswith("():")
+        and lines[1].startswith("stopj(") and lines[1].endswith(")") and lines[2] == "end"
+    )
