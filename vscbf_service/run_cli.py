@@ -87,8 +87,7 @@ def start_mock_robot(cfg: VscbfConfig, config_path: Path) -> subprocess.Popen[by
         "--dashboard-port", str(r.dashboard_port), "--realtime-port", "0",
         "--backend", svc.mock_robot_backend, "--start-running",
     ]
-    if svc.mock_robot_backend == "mujoco":
-        cmd += ["--scene", scene]
+    cmd += ["--scene", scene]
     log.info("starting the mock robot on 127.0.0.1:%d", r.rtde_port, extra={"event": {"kind": "mock_robot"}})
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, env={**os.environ, "MUJOCO_GL": "egl"})
     deadline = time.monotonic() + svc.mock_robot_start_timeout_s

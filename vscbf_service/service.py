@@ -440,6 +440,7 @@ class Service:
         return self.clock()
 
     def _stop_out_of_band(self, cause: str) -> float:
+        self._moving = False
         stop = getattr(self.robot, "stop_out_of_band", None)
         if stop is None:
             return math.nan

@@ -60,7 +60,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--scene",
         default=None,
-        help="scene of the mujoco backend: a bundled name or a .toml path (default paper)",
+        help="scene of the mujoco backend (default paper), or the start pose of the kinematic one:"
+        " a bundled name or a .toml path",
     )
     parser.add_argument(
         "--lockstep",
@@ -120,9 +121,12 @@ def backend_factory(args: argparse.Namespace) -> Callable[[], RobotBackend]:
     if args.backend == "kinematic":
         from sim.mock_robot.kinematic import KinematicBackend
 
-        if args.scene is not None:
-            _log.warning("--scene %s is ignored: the kinematic backend has no scene", args.scene)
-        return KinematicBackend
+        if args.scene is None:
+            return KinematicBackend
+        from sim.scene import load_scene
+
+        start = load_scene(args.scene).robot.start_q_rad  # no physics: only the scene's start pose
+        return lambda: KinematicBackend(q0_rad=start)
     from sim.mock_robot.mujoco_backend import MuJoCoBackend
     from sim.scene import build_model, load_scene
 

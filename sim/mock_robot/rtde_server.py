@@ -115,6 +115,14 @@ class RTDEServer(ThreadedTCPServer):
         except (OSError, ValueError) as error:  # ValueError: closed by its handler meanwhile
             self._drop(session, f"send failed: {error}")
 
+    def drop_clients(self, reason: str = "dropped on request") -> int:
+        """Cut every client's connection (a pulled cable, a controller reboot); how many."""
+        with self._lock:
+            sessions = [s for s in self._sessions if not s.closed]
+        for session in sessions:
+            self._drop(session, reason)
+        return len(sessions)
+
     def _drop(self, session: _Session, reason: str) -> None:
         if session.closed:
             return
