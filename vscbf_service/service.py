@@ -104,6 +104,7 @@ class FrameSlot:
     def __init__(self) -> None:
         self._cv = threading.Condition()
         self._frame: Frame | None = None
+        self._joints: tuple[float, ...] | None = None
         self._arrival_s = math.nan
         self._seq = 0
         self._taken_seq = 0
@@ -113,12 +114,12 @@ class FrameSlot:
         self.ended = False
         self._wakeups = 0
 
-    def put(self, frame: Frame, arrival_s: float) -> None:
-        """Keep ``frame`` as the newest one and wake the loop."""
+    def put(self, frame: Frame, arrival_s: float, joints_rad: tuple[float, ...] | None = None) -> None:
+        """Keep ``frame`` (and the joint angles [rad] it was taken at, if known) and wake the loop."""
         with self._cv:
             if self._seq > self._taken_seq:
                 self.dropped += 1
-            self._frame, self._arrival_s = frame, arrival_s
+            self._frame, self._arrival_s, self._joints = frame, arrival_s, joints_rad
             self._seq += 1
             self.received += 1
             self.error = ""
@@ -142,8 +143,8 @@ class FrameSlot:
             self._wakeups += 1
             self._cv.notify_all()
 
-    def take(self, timeout_s: float) -> tuple[Frame, float] | None:
-        """The newest frame not yet taken and its arrival time, waiting at most ``timeout_s``."""
+    def take(self, timeout_s: float) -> tuple[Frame, float, tuple[float, ...] | None] | None:
+        """The newest frame not yet taken, its arrival time and joints; waits at most ``timeout_s``."""
         with self._cv:
             if self._seq == self._taken_seq:
                 wakeups = self._wakeups
@@ -151,7 +152,7 @@ class FrameSlot:
             if self._seq == self._taken_seq or self._frame is None:
                 return None
             self._taken_seq = self._seq
-            return self._frame, self._arrival_s
+            return self._frame, self._arrival_s, self._joints
 
     @property
     def last_arrival_s(self) -> float:
@@ -233,7 +234,7 @@ class CameraThread:
                 self.slot.fail(f"{type(error).__name__}: {error}")
                 self._stop.wait(0.05)
                 continue
-            self.slot.put(frame, self.clock())
+            self.slot.put(frame, self.clock(), self.source.joint_positions_rad)
 
 
 # --------------------------------------------------------------------------- thumbnails
@@ -528,12 +529,12 @@ class Service:
                         return self._final_status()
                 self._watchdog(now)
                 continue
-            frame, arrival_s = got
+            frame, arrival_s, joints = got
             if self.fault is not None and self.fault.kind in ("frames_stale", "camera_error"):
                 self._clear_fault()
             if self.fault is not None and self.fault.kind in _ROBOT_FAULTS:
                 continue  # no command while the robot cannot take one; the frame is dropped
-            self._cycle(frame, arrival_s)
+            self._cycle(frame, arrival_s, joints)
             self._watchdog(self.clock())
             if self.task.finished and self.once:
                 return self._final_status()
@@ -662,11 +663,19 @@ class Service:
 
     # ---------------------------------------------------------------- one cycle
 
-    def _cycle(self, frame: Frame, arrival_s: float) -> None:
+    def _cycle(self, frame: Frame, arrival_s: float, joints_rad: tuple[float, ...] | None = None) -> None:
         state = self.robot.latest_state()
         if state is None:  # pragma: no cover - _check_robot ran just before
             return
-        q = np.asarray(state.q_rad, dtype=float)
+        # The joint angles the image was taken at: the camera's own (the MuJoCo camera
+        # knows them), else the robot's state when the frame arrived; the newest state is
+        # up to a frame period later and the arm has moved since.
+        if joints_rad is not None:
+            q = np.asarray(joints_rad, dtype=float)
+        else:
+            state_at = getattr(self.robot, "state_at", None)
+            at = state_at(arrival_s) if state_at is not None else None
+            q = np.asarray((at or state).q_rad, dtype=float)
         t0 = self.clock()
         dt = self.dt if self._last_cycle_s is None else min(max(t0 - self._last_cycle_s, 0.5 * self.dt),
                                                              2.0 * self.dt)
@@ -704,6 +713,9 @@ class Service:
         elif plan.needs_target and plan.target is None:
             outcome = self.task.features.point(result).outcome.value
             reason, fault_kind = f"{plan.phase}: target not measured ({outcome})", "target_lost"
+        # the joint speeds that moved the camera are the measured ones (speedj ramps at a
+        # finite acceleration; a stop or a protective halt changes them), not the last command
+        self.core.command_applied(np.asarray(state.qd_rad_s, dtype=float))
         try:
             if reason:  # h of what is visible, for the record; the command is a stop
                 step = self.core.step(q, dt, None, obstacles, u_reference=np.zeros(6), phase=plan.phase)

@@ -176,11 +176,11 @@ class TaskSequencer:
     ) -> TaskStep | None:
         p = self.phase
         if p == "excite":
-            return self._excite(t_s, q)
+            return self._excite(t_s, q, result, frame)
         if p in SERVO_PHASES:
             return self._servo(t_s, result, frame)
         if p in ("approach", "lift", "lower", "retreat"):
-            return self._moving(t_s, q, result)
+            return self._moving(t_s, q, result, frame)
         if p in ("grasp", "release"):
             return self._gripper(t_s, p == "grasp")
         return self._hold(None)
@@ -188,7 +188,9 @@ class TaskSequencer:
     def _hold(self, target: PointMeasurement | None, gripper: bool | None = None) -> TaskStep:
         return TaskStep(self.phase, target, None, np.zeros(6), gripper, False, False)
 
-    def _excite(self, t_s: float, q: np.ndarray) -> TaskStep | None:
+    def _excite(
+        self, t_s: float, q: np.ndarray, result: PerceptionResult, frame: Frame | None
+    ) -> TaskStep | None:
         assert self._entered_s is not None
         if self._q_start is None:
             self._q_start = np.array(q, dtype=float)
@@ -199,7 +201,9 @@ class TaskSequencer:
         u = excitation_command(
             elapsed, q, self._q_start, self.loop.excitation_amplitude_rad, self.loop.excitation_s
         )
-        return TaskStep(self.phase, None, None, u, None, False, False)
+        # the target is measured along: these are the samples the excitation is for
+        target = self.features(self.features.point(result), frame)
+        return TaskStep(self.phase, target, None, u, None, False, False)
 
     def _servo(self, t_s: float, result: PerceptionResult, frame: Frame | None) -> TaskStep | None:
         s = self.settings
@@ -261,7 +265,9 @@ class TaskSequencer:
         self._go("lower", f"‖Δy‖ < {s.goal_px:g} px for {s.hold_s:g} s at y_d2", t_s)
         self._move = _Move([(goal + np.array([0.0, 0.0, 0.03]), R_goal), (goal, R_goal)], t_s)
 
-    def _moving(self, t_s: float, q: np.ndarray, result: PerceptionResult) -> TaskStep | None:
+    def _moving(
+        self, t_s: float, q: np.ndarray, result: PerceptionResult, frame: Frame | None
+    ) -> TaskStep | None:
         s = self.settings
         move = self._move
         if move is None:  # lift / retreat: straight up from where the flange is
@@ -284,7 +290,8 @@ class TaskSequencer:
                 return None
             p_goal, R_goal = move.goals[0]
             u, _ = cartesian_velocity(self.kin, q, p_goal, R_goal, s)
-        return TaskStep(self.phase, None, None, u, None, False, False)
+        target = self.features(self.features.point(result), frame)  # the estimator keeps learning
+        return TaskStep(self.phase, target, None, u, None, False, False)
 
     def _gripper(self, t_s: float, close: bool) -> TaskStep | None:
         assert self._entered_s is not None

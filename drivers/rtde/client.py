@@ -17,6 +17,7 @@ import select
 import socket
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -158,6 +159,8 @@ class RTDEClient(RobotInterface):
         self._conn: _Connection | None = None
         self._lock = threading.Lock()
         self._state: RobotState | None = None
+        #: the last 0.5 s of states at 500 Hz (for :meth:`state_at`)
+        self._history: deque[RobotState] = deque(maxlen=256)
         self._state_event = threading.Condition(self._lock)
         self._error: RobotConnectionError | None = None
         self._seq = 0
@@ -240,6 +243,7 @@ class RTDEClient(RobotInterface):
         conn.reader = reader
         with self._lock:
             self._state = None
+            self._history.clear()
             self._error = None
             self._conn = conn
         conn.thread = threading.Thread(target=self._run, args=(conn,), name="rtde-client", daemon=True)
@@ -336,6 +340,18 @@ class RTDEClient(RobotInterface):
     def latest_state(self) -> RobotState | None:
         """Return the newest state received, or None."""
         return self._state
+
+    def state_at(self, monotonic_s: float) -> RobotState | None:
+        """The newest state received at or before host time ``monotonic_s`` [s] (last 0.5 s), or None.
+
+        For matching a camera frame to the joint angles at its arrival.
+        """
+        with self._lock:
+            history = list(self._history)
+        for st in reversed(history):
+            if st.received_monotonic_s <= monotonic_s:
+                return st
+        return None
 
     def state(self) -> RobotState:
         """Return the newest state; raise RobotConnectionError if the link failed or none came."""
@@ -583,6 +599,7 @@ class RTDEClient(RobotInterface):
             state = self._to_state(values)
             with self._lock:
                 self._state = state
+                self._history.append(state)
                 self.packages_received += 1
                 self._state_event.notify_all()
         elif packet.type in (PacketType.TEXT_MESSAGE, PacketType.PAUSE):
