@@ -140,19 +140,30 @@ def test_the_gripper_phase_holds_still_and_closes(kin):
     assert seq.phase == "lift"
 
 
-def test_after_the_lift_the_place_marker_is_tracked_and_the_target_estimator_restarts(kin):
-    seq = TaskSequencer(make_cfg(), kin, (640, 480))
+def test_after_the_lift_the_place_marker_is_tracked_excited_then_servoed(kin):
+    seq = TaskSequencer(make_cfg(place_excitation_s=0.3), kin, (640, 480))
     seq._go("lift", "test", 0.0)
     seq._move = None
     # a lift that has arrived already: goal = where the flange is
     seq.settings = dataclasses.replace(seq.settings, lift_m=0.0)
-    steps, _ = run(seq, result(lost(0), point(1, (359.0, 258.0))), 2)
-    assert seq.phase == "servo_place"
+    place = result(lost(0), point(1, (359.0, 258.0)))
+    steps, t = run(seq, place, 2)
+    assert seq.phase == "excite_place"
     assert any(s.reset_target for s in steps)
     assert seq.features.which == "place"
     s = steps[-1]
-    np.testing.assert_allclose(s.y_d_px, [359.0, 258.0])
-    np.testing.assert_allclose(s.target.y_px, [359.0, 258.0])
+    assert s.y_d_px is None and s.u_reference_rad_s is not None  # excitation motions
+    np.testing.assert_allclose(s.target.y_px, [359.0, 258.0])  # with the place marker measured
+    steps, _ = run(seq, place, 12, t0=t)
+    assert seq.phase == "servo_place"
+    np.testing.assert_allclose(steps[-1].y_d_px, [359.0, 258.0])
+    assert "excitation of 0.3 s done" in seq.drain_events()[-1].cause
+
+
+def test_the_first_excitation_measures_the_target_along(kin):
+    seq = TaskSequencer(make_cfg(), kin, (640, 480))
+    steps, _ = run(seq, result(point(0, (300.0, 300.0))), 3)
+    assert all(s.target is not None and not s.needs_target for s in steps)
 
 
 def test_failing_from_outside_ends_the_task_once(kin):

@@ -361,6 +361,11 @@ class TaskConfig:
     grasp_depth_in_tool_m: float = 0.06
     pregrasp_height_m: float = 0.06
     lift_m: float = 0.20
+    #: before the place servo: small joint motions about the lifted pose with the place
+    #: marker measured, so that its new estimator starts from informative samples [s], [rad]
+    #: (0 s: none, the paper's sequence)
+    place_excitation_s: float = 1.5
+    place_excitation_amplitude_rad: float = 0.04
     #: the object's height [m] (the lower move puts its bottom just above the place marker)
     object_height_m: float = 0.05
     #: gap between the object's bottom and the place pad when released

@@ -15,7 +15,9 @@ The phases (the experiment in ``sim.experiment`` runs the same ones):
 3. ``approach``: back-project the object marker's centre with its depth and the
    *nominal* camera, move above it and around it (tool axis down, fingers along the
    marker's edges); ``grasp``: close the gripper; ``lift``.
-4. ``servo_place``: the target estimator restarts on the place marker, servoed to y_d2.
+4. ``excite_place``: the target estimator restarts on the place marker, which is measured
+   during small joint motions about the lifted pose (``task.place_excitation_s``; 0: none);
+   ``servo_place``: servo it to y_d2.
 5. ``lower`` onto the place marker; ``release``: open; ``retreat``: up; ``done``.
 
 A servo phase whose target stays out of sight longer than ``lost_timeout_s``, or that
@@ -58,11 +60,11 @@ TaskSettings = TaskConfig
 #: the phases in their order; ``failed`` can follow any of them
 PHASES = (
     "excite", "servo_grasp", "approach", "grasp", "lift",
-    "servo_place", "lower", "release", "retreat", "done",
+    "excite_place", "servo_place", "lower", "release", "retreat", "done",
 )
 FINAL_PHASES = frozenset({"done", "failed"})
 SERVO_PHASES = frozenset({"servo_grasp", "servo_place"})
-_AFTER_MOVE = {"approach": "grasp", "lift": "servo_place", "lower": "release", "retreat": "done"}
+_AFTER_MOVE = {"approach": "grasp", "lift": "excite_place", "lower": "release", "retreat": "done"}
 
 
 class TaskEvent(NamedTuple):
@@ -146,6 +148,7 @@ class TaskSequencer:
     def _go(self, phase: str, cause: str, t_s: float, kind: str = "phase") -> None:
         previous, self.phase = self.phase, phase
         self._entered_s = t_s
+        self._q_start = None
         self._held = 0
         self._lost_since_s = None
         self._move = None
@@ -175,7 +178,7 @@ class TaskSequencer:
         self, t_s: float, q: np.ndarray, result: PerceptionResult, frame: Frame | None
     ) -> TaskStep | None:
         p = self.phase
-        if p == "excite":
+        if p in ("excite", "excite_place"):
             return self._excite(t_s, q, result, frame)
         if p in SERVO_PHASES:
             return self._servo(t_s, result, frame)
@@ -194,13 +197,15 @@ class TaskSequencer:
         assert self._entered_s is not None
         if self._q_start is None:
             self._q_start = np.array(q, dtype=float)
+        first = self.phase == "excite"
+        duration = self.loop.excitation_s if first else self.settings.place_excitation_s
+        amplitude = (self.loop.excitation_amplitude_rad if first
+                     else self.settings.place_excitation_amplitude_rad)
         elapsed = t_s - self._entered_s
-        if elapsed >= self.loop.excitation_s:
-            self._go("servo_grasp", f"excitation of {self.loop.excitation_s:g} s done", t_s)
+        if elapsed >= duration:
+            self._go("servo_grasp" if first else "servo_place", f"excitation of {duration:g} s done", t_s)
             return None
-        u = excitation_command(
-            elapsed, q, self._q_start, self.loop.excitation_amplitude_rad, self.loop.excitation_s
-        )
+        u = excitation_command(elapsed, q, self._q_start, amplitude, duration)
         # the target is measured along: these are the samples the excitation is for
         target = self.features(self.features.point(result), frame)
         return TaskStep(self.phase, target, None, u, None, False, False)
@@ -284,7 +289,7 @@ class TaskSequencer:
             if not move.goals:
                 nxt = _AFTER_MOVE[self.phase]
                 self._go(nxt, f"{self.phase}: arrived within {s.move_tolerance_m * 1e3:g} mm", t_s)
-                if nxt == "servo_place":
+                if nxt == "excite_place":
                     self.features.track("place")
                     self._reset_pending = True
                 return None
