@@ -52,6 +52,16 @@ def _cmd_demo_kinematic(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_service(args: argparse.Namespace) -> int:
+    from vscbf_service.bench_service import DEFAULT_RATES_HZ, bench_service
+    from vscbf_service.config import load_config
+
+    cfg = load_config(args.config) if args.config else None
+    rates = tuple(args.rates) if args.rates else DEFAULT_RATES_HZ
+    print(_dump(bench_service(cfg, rate_hz=args.rate, seconds=args.seconds, rates_hz=rates)))
+    return 0
+
+
 def _cmd_bench_control(args: argparse.Namespace) -> int:
     from vscbf_service.bench import bench_control
     from vscbf_service.config import load_config
@@ -100,6 +110,15 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--cycles", type=int, default=10_000)
     ctl.add_argument("--seed", type=int, default=0)
     ctl.set_defaults(func=_cmd_bench_control)
+    svc = bench_sub.add_parser(
+        "service", help="the service loop: frame-to-speedj latency and the highest camera rate without drops"
+    )
+    svc.add_argument("--config", help="configuration file (default config/sim.toml)")
+    svc.add_argument("--rate", type=float, default=30.0, help="camera rate of the latency figures [Hz]")
+    svc.add_argument("--seconds", type=float, default=6.0, help="run time per rate [s]")
+    svc.add_argument("--rates", type=float, nargs="+", default=None,
+                     help="camera rates to try for max_rate_hz [Hz] (default 30 60 90 120 150 200 250)")
+    svc.set_defaults(func=_cmd_bench_service)
     importlib.import_module("sim.experiment_cli").register_bench(bench_sub)
 
     for name in _SUBCOMMAND_MODULES:

@@ -138,6 +138,14 @@ class TaskSequencer:
         out, self.events = self.events, []
         return out
 
+    def start_at(self, phase: str, t_s: float, cause: str = "started here") -> None:
+        """Begin the task at ``phase`` (a benchmark, a resumed task); servo phases track their marker."""
+        if phase not in PHASES:
+            raise ValueError(f"unknown phase {phase!r} (phases: {', '.join(PHASES)})")
+        self.features.track("place" if phase in ("excite_place", "servo_place", "lower", "release", "retreat")
+                            else "object")
+        self._go(phase, cause, t_s)
+
     def fail(self, cause: str, t_s: float) -> None:
         """End the task in ``failed`` with ``cause`` (also for faults the service decides)."""
         if self.finished:
