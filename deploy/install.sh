@@ -141,10 +141,14 @@ run install -D -m 0644 "$src/deploy/zenoh-dashboard.json5" "$prefix/share/zenoh-
 # 3 ---------------------------------------------------------------------------------
 step "3/6 configuration $config"
 run install -d -m 0750 -o root -g "$user" "$etc_dir"
+# core.toml: the defaults that vscbf.toml extends (replaced on every install);
+# vscbf.toml: the site's set-up, from config/ur3-d435i.toml (kept once it exists)
+run install -m 0640 -o root -g "$user" "$src/config/core.toml" "$etc_dir/core.toml"
 if [ -f "$config" ]; then
   note "$config exists, kept"
 else
-  run install -m 0640 -o root -g "$user" "$src/config/core.toml" "$config"
+  run install -m 0640 -o root -g "$user" "$src/config/ur3-d435i.toml" "$config"
+  note "edit rtde.host and the marker ids in $config"
 fi
 
 # 4 ---------------------------------------------------------------------------------

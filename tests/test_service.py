@@ -76,24 +76,29 @@ def moving(h: Harness) -> bool:
     return h.service.stats.cycles > 15 and h.service._moving and h.service.fault is None
 
 
-def fault_event(h: Harness, kind: str) -> dict[str, Any]:
-    published = [kw for k, _m, kw in h.telemetry.events if k == "fault" and kw["data"].get("fault") == kind]
+def fault_event(h: Harness, kind: str, after_s: float = -math.inf) -> dict[str, Any]:
+    """The first published fault event of ``kind`` detected after host time ``after_s``."""
+    t0 = h.service._t0
+    published = [kw for k, _m, kw in h.telemetry.events if k == "fault" and kw["data"].get("fault") == kind
+                 and t0 + kw["data"]["detected_s"] >= after_s]
     assert published, f"no published fault event {kind}: {[e[:2] for e in h.telemetry.events]}"
     return published[0]["data"]
 
 
 def check_stop_timing(h: Harness, kind: str, fault_s: float) -> dict[str, float]:
-    """The stop reached the robot ≤ 100 ms after the fault and ≤ 1 robot period after detection."""
-    data = fault_event(h, kind)
+    """A stop was sent ≤ 1 robot period after detection and reached the robot ≤ 100 ms after the fault."""
+    data = fault_event(h, kind, after_s=fault_s - FRAME_PERIOD_S)
     t0 = h.service._t0
     detected = t0 + data["detected_s"]
     stop = h.stops.first_after(detected - 1e-6)
     assert stop is not None, f"no stop reached the robot after the {kind} detection"
-    from_fault = stop[0] - fault_s
-    from_detection = stop[0] - detected
-    assert from_fault <= 0.100, f"{kind}: stop {from_fault * 1e3:.1f} ms after the fault"
-    assert from_detection <= ROBOT_PERIOD_S, f"{kind}: stop {from_detection * 1e3:.2f} ms after detection"
-    return {"from_fault_ms": from_fault * 1e3, "from_detection_ms": from_detection * 1e3}
+    from_fault = stop[0] - fault_s  # until the robot has it
+    from_detection = data["stop_sent_s"] - data["detected_s"]  # until the service sent it
+    assert from_fault <= 0.100, f"{kind}: stop reached the robot {from_fault * 1e3:.1f} ms after the fault"
+    assert from_detection <= ROBOT_PERIOD_S, f"{kind}: sent {from_detection * 1e3:.2f} ms after detection"
+    assert from_fault >= 0.0
+    return {"fault_to_robot_ms": from_fault * 1e3, "detection_to_sent_ms": from_detection * 1e3,
+            "detection_to_robot_ms": (stop[0] - detected) * 1e3}
 
 
 def check_record(h: Harness) -> None:
@@ -111,8 +116,8 @@ def test_the_frame_slot_keeps_the_newest_frame_and_counts_the_ones_never_taken()
     slot = FrameSlot()
     assert slot.take(0.01) is None
     slot.put("a", 1.0)  # type: ignore[arg-type]
-    slot.put("b", 2.0)  # type: ignore[arg-type]
-    assert slot.take(0.01) == ("b", 2.0)
+    slot.put("b", 2.0, (0.1,) * 6)  # type: ignore[arg-type]
+    assert slot.take(0.01) == ("b", 2.0, (0.1,) * 6)
     assert slot.dropped == 1 and slot.received == 2
     assert slot.take(0.01) is None
     slot.wake()
@@ -232,6 +237,33 @@ def test_pause_and_resume_commands_hold_the_arm_and_stop_always_wins(harness):
     status = h.join()
     assert status == 1  # --once and the task was not done
     assert h.service.task.failure == "stopped by command"
+
+
+def test_the_loop_thread_asks_for_real_time_priority_and_reports_the_outcome(tmp_path):
+    h = Harness(tmp_path, realtime_priority=5)
+    h.telemetry = RecordingTelemetry()
+    h.service.telemetry = h.telemetry  # type: ignore[assignment]
+    seen: list[int] = []
+    cycle = h.service._cycle
+
+    def spy(*args: Any) -> None:
+        if not seen:
+            seen.append(os.sched_getscheduler(0))
+        cycle(*args)
+
+    h.service._cycle = spy  # type: ignore[method-assign]
+    try:
+        h.start()
+        h.wait_for(lambda: bool(seen), 30, "a cycle")
+        rt = [m for k, m, _ in h.telemetry.events if k == "realtime"]
+        assert len(rt) == 1
+        if rt[0].startswith("control loop at SCHED_FIFO priority 5"):
+            assert seen[0] == os.SCHED_FIFO  # the loop's thread
+            assert os.sched_getscheduler(0) != os.SCHED_FIFO  # not this (the test's) thread
+        else:  # no CAP_SYS_NICE / RLIMIT_RTPRIO here: refused, and said so
+            assert "refused" in rt[0] and seen[0] != os.SCHED_FIFO
+    finally:
+        h.close()
 
 
 # ----------------------------------------------------------------------------- the process

@@ -428,6 +428,11 @@ class ServiceConfig:
     robot_recover_timeout_s: float = 10.0
     #: deceleration of every stop the service commands [rad/s²]
     stop_decel_rad_s2: float = 4.0
+    #: SCHED_FIFO priority of the control loop's thread (1..99; 0: the normal scheduler),
+    #: set after every other thread has started so that none inherits it
+    realtime_priority: int = 0
+    #: lock the process's memory (mlockall) so that page faults cannot stall the loop
+    lock_memory: bool = False
     #: stderr log lines: one JSON object per line (journald) or plain text
     log_format: Literal["json", "text"] = "json"
     log_level: Literal["debug", "info", "warning", "error"] = "info"
@@ -444,6 +449,8 @@ class ServiceConfig:
                      "mock_robot_start_timeout_s"):
             if getattr(self, name) <= 0:
                 raise ctx.error(f"{key}.{name}", f"must be > 0, got {getattr(self, name)}")
+        if not 0 <= self.realtime_priority <= 99:
+            raise ctx.error(f"{key}.realtime_priority", f"must be in 0..99, got {self.realtime_priority}")
         if self.health_poll_s > 0.05:
             raise ctx.error(f"{key}.health_poll_s", f"must be <= 0.05 s, got {self.health_poll_s}")
         if self.camera == "replay" and not self.recording:

@@ -45,6 +45,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import os
 import signal
 import threading
 import time
@@ -499,6 +500,7 @@ class Service:
                    run_dir=str(self.run_dir))
         self.notifier.ready(f"running: {self.task.phase}")
         self._status()
+        self._realtime()
         try:
             status = self.exit_status = self._loop()
         except BaseException as error:  # a bug: stop the arm, keep the record, re-raise
@@ -509,6 +511,27 @@ class Service:
         finally:
             self._shutdown()
         return status
+
+    def _realtime(self) -> None:
+        """Real-time priority for this (the loop's) thread and locked memory, as configured."""
+        svc = self.cfg.service
+        if svc.lock_memory:
+            import ctypes
+            import ctypes.util
+
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            if libc.mlockall(1 | 2) != 0:  # MCL_CURRENT | MCL_FUTURE
+                err = ctypes.get_errno()
+                self.event("realtime", f"mlockall failed: {os.strerror(err)} (LimitMEMLOCK?)",
+                           level="warning")
+        if svc.realtime_priority > 0:
+            try:  # pid 0: the calling thread only; threads started earlier keep their policy
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(svc.realtime_priority))
+            except (OSError, AttributeError) as error:
+                self.event("realtime", f"SCHED_FIFO {svc.realtime_priority} refused: {error} (LimitRTPRIO?)",
+                           level="warning")
+            else:
+                self.event("realtime", f"control loop at SCHED_FIFO priority {svc.realtime_priority}")
 
     def _loop(self) -> int:
         svc = self.cfg.service
