@@ -88,6 +88,7 @@ _CYCLE_FAULTS = frozenset({
     "target_lost", "invalid_depth", "measurement_refused", "filter_failed", "robot_command",
     "frames_stale", "camera_error",
 })
+_WATCHDOG_TOLERATED = frozenset({"target_lost", "invalid_depth", "protective_stop"})
 _ROBOT_FAULTS = frozenset({"robot_stale", "robot_not_running", "protective_stop"})
 _MOVABLE = frozenset({SafetyMode.NORMAL, SafetyMode.REDUCED})
 _PROTECTIVE = frozenset({
@@ -556,6 +557,7 @@ class Service:
             if self.fault is not None and self.fault.kind in ("frames_stale", "camera_error"):
                 self._clear_fault()
             if self.fault is not None and self.fault.kind in _ROBOT_FAULTS:
+                self._watchdog(now)
                 continue  # no command while the robot cannot take one; the frame is dropped
             self._cycle(frame, arrival_s, joints)
             self._watchdog(self.clock())
@@ -680,8 +682,14 @@ class Service:
             self._enter_fault("frames_stale", cause, now)
 
     def _watchdog(self, now: float) -> None:
-        healthy = self.fault is None or self.fault.kind in ("target_lost", "invalid_depth")
-        if healthy:
+        """Feed systemd's watchdog while the loop is healthy.
+
+        Healthy: no fault, or one that the loop handles by design while the rest works
+        (the target out of view, invalid depth, a protective stop it holds through). A
+        camera that delivers nothing, a stale robot link or a control program that will
+        not run starve it, and systemd restarts the service after ``WatchdogSec``.
+        """
+        if self.fault is None or self.fault.kind in _WATCHDOG_TOLERATED:
             self.notifier.watchdog_if_due(now)
 
     # ---------------------------------------------------------------- one cycle
