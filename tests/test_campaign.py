@@ -8,11 +8,13 @@ import pytest
 
 from sim.campaign import (
     ARMS,
+    SWEEP,
     CampaignSettings,
     FrameDistorter,
     TrialJob,
     ibvs_command,
     make_trial,
+    mark_blocked,
     markdown_table,
     run_campaign,
     run_trial_arm,
@@ -116,14 +118,51 @@ def test_summary_table_counts_per_arm():
             collided = arm in ("off", "ibvs") and trial % 2 == 0
             results.append({"trial": trial, "arm": arm, "blocking": trial % 2 == 0, "converged": True,
                             "collisions": int(collided), "min_h": -0.01 if arm == "paper" else 0.1,
-                            "min_clearance_m": -0.002 if collided else 0.05, "time_to_goal_s": 2.0})
+                            "min_clearance_m": -0.002 if collided else 0.05, "time_to_goal_s": 2.0,
+                            "collisions_with_h": int(collided and arm == "ibvs"),
+                            "collisions_without_h": int(collided and arm == "off")})
     table = summarize(results, ARMS, CampaignSettings(), 4, 0)
     assert table["arms"]["exact"]["success_rate"] == 1.0
     assert table["arms"]["off"]["collision_rate_blocking"] == 1.0
     assert table["arms"]["off"]["collision_rate_free"] == 0.0
+    off, ibvs = table["arms"]["off"], table["arms"]["ibvs"]
+    assert off["blocked_trials_collided"] == 2 and off["free_trials_collided"] == 0
+    assert off["collisions_without_h"] == 2 and ibvs["collisions_with_h"] == 2
+    assert off["trials_collision_only_without_h"] == 2
     assert table["arms"]["paper"]["trials_min_h_below_0"] == 4
     md = markdown_table(table)
     assert md.count("\n| ") == 6 and "320x240" not in md and "480x360" in md
+    assert "| off | 50% | 50% | 2 of 2 | 0 of 2 |" in md  # a collision is no success
+
+
+def test_the_sweep_decides_which_trials_are_blocked():
+    # a blocker was placed in trials 0 and 1, but only trial 1's sweep reaches it; trial 2 had
+    # none placed yet its sweep reaches a bystander
+    results = [{"trial": t, "arm": arm, "blocking": t < 2} for t in range(3) for arm in ARMS]
+    results += [{"trial": t, "arm": SWEEP, "blocking": t < 2, "blocked_by": by}
+                for t, by in ((0, []), (1, ["blocker"]), (2, ["bystander_0"]))]
+    marked = mark_blocked(results)
+    assert [r["blocking"] for r in marked if r["arm"] == "exact"] == [False, True, True]
+    assert all(r["blocking"] == (r["trial"] > 0) for r in marked)
+    assert results[0]["blocking"] is True  # the input is not changed
+    # without a sweep, a placed blocker counts as blocking
+    assert mark_blocked(results[:4])[0]["blocking"] is True
+
+
+def test_a_blocked_trial_is_swept_into_and_its_collision_explained():
+    # trial 21 of seed 0: the post stands under the gripper, which the camera does not see
+    s = CampaignSettings(servo_timeout_s=1.0)
+    trial = make_trial(CFG, BASE, 21, 0, s)
+    sweep = run_trial_arm(TrialJob(trial, SWEEP, s, CFG))
+    assert sweep["blocked_by"] == ["blocker"] and sweep["collisions"] == 0  # passes through it
+    assert sweep["swept_clearance_m"]["blocker"] < 0 < min(
+        v for k, v in sweep["swept_clearance_m"].items() if k != "blocker"
+    )
+    off = run_trial_arm(TrialJob(trial, "off", s, CFG))
+    assert off["collisions"] >= 1 and off["contacts"][0]["obstacle"] == "blocker"
+    # the finding: no h_i for the post when it was hit (its marker not in the image)
+    assert off["contacts"][0]["h"] is None and off["collisions_without_h"] == off["collisions"]
+    assert off["contacts"][0]["outcome"] in ("lost", "missing_depth")
 
 
 def test_one_short_trial_runs_for_every_arm():
@@ -139,12 +178,16 @@ def test_one_short_trial_runs_for_every_arm():
 def test_hundred_trial_campaign(tmp_path):
     table = run_campaign(100, 0, out_dir=tmp_path, progress=False)
     exact, off = table["arms"]["exact"], table["arms"]["off"]
+    assert table["blocking_trials"] > 0
     assert exact["trials_min_h_below_0"] == 0
-    assert off["collision_rate_blocking"] > 0.5  # the rendered path differs a little from the predicted one
-    assert exact["collision_rate_free"] == 0.0 and off["collision_rate_free"] == 0.0
-    if exact["collision_rate_blocking"] > 0:
-        pytest.xfail(
-            "finding: the blocker stands under the gripper, which the eye-in-hand camera does not see; "
-            "h >= 0 held while the true clearance reached zero (docs/campaign.md)"
-        )
+    # blocked = the unfiltered arm's swept geometry reaches an obstacle: it collides there, only there
+    assert off["blocked_trials_collided"] == table["blocking_trials"]
+    assert off["free_trials_collided"] == 0
+    # inside the paper's assumptions (the obstacle had an h_i when touched) exact never collides
+    assert exact["collisions_with_h"] == 0
     assert math.isfinite(exact["median_time_to_goal_s"])
+    if exact["collision_rate"] > 0:
+        pytest.xfail(
+            "finding: obstacles hit by exact had no h_i when touched (not in the image or inside the "
+            "camera's blind range); h >= 0 held while the true clearance reached zero (docs/campaign.md)"
+        )

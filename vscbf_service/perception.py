@@ -9,6 +9,9 @@ bits are detected again at full resolution in a crop around them; :class:`Percep
 detects at full resolution every ``full_detection_every`` frames and looks for the
 previous frame's markers at full resolution where the scaled detection misses them,
 so a marker too small for half resolution is found within that period and then kept.
+Between its searches of the whole frame (every ``search_every`` frames, and whenever a
+tracked marker is not where it was) it detects only in regions of interest around the
+previous frame's markers (:func:`detect_in_regions`), the same way.
 
 - **Feature point** (target, place): y is the marker's centre, the intersection of its
   diagonals (the projection of the square's centre, exact under perspective), and its
