@@ -326,8 +326,6 @@ def test_the_page_loads_and_its_plots_advance_with_the_services_live_data(stack,
           f"{points2 - points1:.0f} new h samples in {wall:.2f} s; task {_text(page, 'task-state')}")
 
 
-@pytest.mark.xfail(strict=True, reason="service bug: ImageWorker._draw reads obs.y_px and obs.r_px, which "
-                   "ObstacleMeasurement calls center_px and radius_px: no thumbnail with an obstacle in view")
 def test_the_camera_thumbnail_keeps_coming_while_an_obstacle_is_in_view(stack, page):
     _wait_live(page, stack, 60.0)
     seen: list[tuple[int | None, bool]] = []  # (the newest thumbnail's index, an obstacle in view)
@@ -375,8 +373,6 @@ def test_a_service_that_falls_silent_shows_stale_within_one_second(stack, page, 
     assert stack.service.proc.poll() is None, stack.diagnostics()
 
 
-@pytest.mark.xfail(strict=True, reason="service bug: after a Zenoh stop command Service._check_requests "
-                   "loops forever (TelemetryPublisher.poll_command returns STOP on every later poll)")
 def test_the_stop_button_stops_the_arm_and_the_service(stack, page, shots):
     _wait_live(page, stack, 60.0)
     page.wait_for_selector("#btn-stop", state="visible", timeout=10_000)
@@ -402,11 +398,11 @@ def test_the_stop_button_stops_the_arm_and_the_service(stack, page, shots):
     kinds = [(e["kind"], e["message"]) for e in events]
     stop = [e for e in events if e["kind"] == "stop"]
     assert len(stop) == 1 and stop[0]["message"] == "stop command", kinds
-    assert any(k == "failed" and "stopped by command" in m for k, m in kinds), kinds
+    assert any(k == "stopped" and "stopped by command" in m for k, m in kinds), kinds
     assert kinds[-1][0] == "exit", kinds
     summary = stack.service.summary()
     assert summary["end_reason"] == "stop command" and summary["exit_status"] == 0, summary
-    assert summary["task_state"] == "failed" and summary["failure"] == "stopped by command", summary
+    assert summary["task_state"] == "stopped" and summary["failure"] == "stopped by command", summary
     # the page: the command went out, the service answered, then its session closed
     assert f"sent stop to {stack.robot}" in _text(page, "cmd-result")
     page.wait_for_function("document.getElementById('events').textContent.includes('received stop')",

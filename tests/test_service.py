@@ -236,7 +236,7 @@ def test_pause_and_resume_commands_hold_the_arm_and_stop_always_wins(harness):
     h.telemetry.commands += [Command.PAUSE, Command.STOP, Command.RESUME]
     status = h.join()
     assert status == 1  # --once and the task was not done
-    assert h.service.task.failure == "stopped by command"
+    assert h.service.task.phase == "stopped" and h.service.task.failure == "stopped by command"
 
 
 def test_the_loop_thread_asks_for_real_time_priority_and_reports_the_outcome(tmp_path):

@@ -160,8 +160,6 @@ def test_ready_watchdog_status_and_stopping_reach_the_notify_socket(tmp_path, sy
         assert any(" fault: " in s for s in statuses), statuses
 
 
-@pytest.mark.xfail(strict=True, reason="service bug: no STATUS= on a task phase change "
-                   "(Service._drain_task_events calls _status() only for done and failed)")
 def test_status_follows_each_phase_change_at_once(tmp_path, systemd):
     with _service(tmp_path, systemd, once=True) as svc:
         try:

@@ -172,4 +172,7 @@ def test_failing_from_outside_ends_the_task_once(kin):
     seq.fail("something else", 2.0)
     assert seq.phase == "failed" and seq.failure == "protective stop" and seq.finished
     assert [e.kind for e in seq.drain_events()] == ["failed"]
-    assert set(FINAL_PHASES) <= {*PHASES, "failed"}
+    assert set(FINAL_PHASES) <= {*PHASES, "failed", "stopped"}
+    seq = TaskSequencer(make_cfg(), kin, (640, 480))
+    seq.stop("stop command", 1.0)
+    assert seq.phase == "stopped" and seq.finished and seq.drain_events()[-1].kind == "stopped"

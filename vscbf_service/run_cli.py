@@ -56,7 +56,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     except ConfigError as error:
         print(f"vscbf run: bad configuration: {error}", file=sys.stderr)
         return 2
-    return run_service(cfg, path, once=args.once, run_dir=Path(args.run_dir) if args.run_dir else None)
+    status = run_service(cfg, path, once=args.once, run_dir=Path(args.run_dir) if args.run_dir else None)
+    # Everything is stopped, flushed and closed. Exit now rather than through interpreter
+    # finalisation, which can abort the process when a native thread (GL, Zenoh) still
+    # calls into Python at that moment: a clean stop must not look like a crash to systemd.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    logging.shutdown()
+    os._exit(status)
 
 
 def _listening(host: str, port: int, timeout_s: float = 0.3) -> bool:

@@ -69,7 +69,7 @@ from vscbf_service.perception import Outcome, Perception, PerceptionResult
 from vscbf_service.run_dir import SUMMARY_FILE, write_run_metadata
 from vscbf_service.run_record import RECORD_FILE, BackgroundWriter
 from vscbf_service.sdnotify import SystemdNotifier
-from vscbf_service.task import TaskSequencer, TaskStep
+from vscbf_service.task import FINAL_PHASES, TaskSequencer, TaskStep
 from vscbf_service.telemetry import Command, CycleContext, TelemetryPublisher, jpeg_thumbnail
 
 log = logging.getLogger("vscbf.service")
@@ -175,12 +175,18 @@ class CameraThread:
         self._stop = threading.Event()
         #: set when the source is open, streaming and warmed up (or failed to be)
         self.ready = threading.Event()
+        self._go = threading.Event()
         self._thread = threading.Thread(target=self._run, name="camera", daemon=True)
 
     def start(self) -> None:
         """Start the thread: it opens and starts the source if needed, warms it up, then reads."""
         if not self._thread.is_alive() and not self.ready.is_set():
             self._thread.start()
+
+    def start_reading(self) -> None:
+        """Let the thread read frames (after its warm-up; :meth:`start` first)."""
+        self.start()
+        self._go.set()
 
     def wait_ready(self, timeout_s: float) -> bool:
         """Wait until the source is open, started and warmed up (or failed: see :attr:`slot`)."""
@@ -189,6 +195,7 @@ class CameraThread:
     def stop(self, timeout_s: float = 2.0) -> None:
         """Stop reading; the thread stops and closes the source on its way out."""
         self._stop.set()
+        self._go.set()
         if self._thread.is_alive():
             self._thread.join(timeout_s)
 
@@ -206,6 +213,7 @@ class CameraThread:
                 return
             finally:
                 self.ready.set()
+            self._go.wait()  # no reads before the loop runs (the robot may not be connected yet)
             self._read_loop()
         finally:  # a source's resources (a GL context, a USB pipeline) belong to this thread
             try:
@@ -251,6 +259,7 @@ class ImageWorker:
         self._cv = threading.Condition()
         self._pending: tuple[Any, ...] | None = None
         self._closed = False
+        self._warned = False
         self._thread = threading.Thread(target=self._run, name="thumbnail", daemon=True)
         self._thread.start()
 
@@ -279,8 +288,10 @@ class ImageWorker:
             try:
                 jpeg, w, h = self._draw(*item)
                 self.publisher.publish_image(jpeg, t_s=item[5], width_px=w, height_px=h)
-            except Exception:  # pragma: no cover - never let a drawing error matter
-                log.debug("thumbnail failed", exc_info=True)
+            except Exception as error:  # never let a drawing error matter, but say so once
+                if not self._warned:
+                    self._warned = True
+                    log.warning("thumbnail failed (further failures not logged): %s", error, exc_info=True)
 
     def _draw(self, frame: Frame, result: PerceptionResult, y: np.ndarray | None, y_d: np.ndarray | None,
               obstacles: dict[str, Any], t_s: float) -> tuple[bytes, int, int]:
@@ -292,9 +303,9 @@ class ImageWorker:
 
         for det in result.detections:
             cv2.polylines(img, [np.round(det.corners).astype(np.int32)], True, (0, 200, 255), 2)
-        for name, obs in obstacles.items():
-            c = px(obs.y_px)
-            cv2.circle(img, c, max(1, round(float(obs.r_px))), (0, 0, 255), 2)
+        for name, obs in obstacles.items():  # ObstacleMeasurement: the disc the filter uses
+            c = px(obs.center_px)
+            cv2.circle(img, c, max(1, round(float(obs.radius_px))), (0, 0, 255), 2)
             cv2.putText(img, name, (c[0] + 4, c[1] - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 255), 1)
         cv2.drawMarker(img, px(self.end_effector_px), (255, 0, 255), cv2.MARKER_TILTED_CROSS, 16, 2)
         if y_d is not None:
@@ -496,7 +507,7 @@ class Service:
             from vscbf_service.run_dir import config_as_dict
 
             self.telemetry.set_config(config_as_dict(self.cfg))
-        self.camera_thread.start()
+        self.camera_thread.start_reading()
         self.event("started", f"service started: camera {self.camera.name}, run directory {self.run_dir}",
                    run_dir=str(self.run_dir))
         self.notifier.ready(f"running: {self.task.phase}")
@@ -573,18 +584,19 @@ class Service:
 
     def _check_requests(self) -> int | None:
         if self.telemetry is not None:
-            while (cmd := self.telemetry.poll_command()) is not None:
-                if cmd is Command.STOP:
-                    self.request_stop("stop command")
-                elif cmd is Command.PAUSE and not self.paused:
-                    self.paused = True
-                    self._stop_arm("paused")
-                    self.event("paused", "pause command")
-                    self._status()
-                elif cmd is Command.RESUME and self.paused:
-                    self.paused = False
-                    self.event("resumed", "resume command")
-                    self._status()
+            # one command a pass: a stop stays pending in the inbox ("stop always wins")
+            cmd = self.telemetry.poll_command()
+            if cmd is Command.STOP:
+                self.request_stop("stop command")
+            elif cmd is Command.PAUSE and not self.paused:
+                self.paused = True
+                self._stop_arm("paused")
+                self.event("paused", "pause command")
+                self._status()
+            elif cmd is Command.RESUME and self.paused:
+                self.paused = False
+                self.event("resumed", "resume command")
+                self._status()
         if not self._stop_cause:
             return None
         detected = self.clock()
@@ -597,7 +609,7 @@ class Service:
                 return 128 + self._stop_signal
             return EXIT_OK
         if not self.task.finished:
-            self.task.fail("stopped by command", self._task_time_s)
+            self.task.stop("stopped by command", self._task_time_s)
             self._drain_task_events()
         self.end_reason = self._stop_cause
         return EXIT_TASK_FAILED if self.once and self.task.phase != "done" else EXIT_OK
@@ -833,10 +845,9 @@ class Service:
             level = "error" if ev.kind == "failed" else "info"
             self.event(ev.kind, f"{ev.previous or '-'} -> {ev.phase}: {ev.cause}", level=level,
                        phase=ev.phase, previous=ev.previous, task_time_s=ev.t_s)
-            if ev.kind in ("failed", "done") or ev.phase in ("done", "failed"):
-                self._status()
-                if self._moving:
-                    self._stop_arm(ev.cause)
+            self._status()
+            if ev.phase in FINAL_PHASES and self._moving:
+                self._stop_arm(ev.cause)
 
     # ---------------------------------------------------------------- the end
 
@@ -888,6 +899,11 @@ class Service:
         self.camera_thread.stop()
         if self.images is not None:
             self.images.close()
+        if self.telemetry is not None:  # the final task state, for monitors (the loop has ended)
+            state = self.robot.latest_state()
+            q = np.asarray(state.q_rad, dtype=float) if state is not None else np.zeros(6)
+            self.telemetry.publish_state(self._idle_step(self.task.phase, self.end_reason),
+                                         CycleContext(self.now_s(), self.task.phase, q, None, None, 0.0))
         summary = self.summary()
         self.event("exit", f"service exits: {self.end_reason or self.task.phase}",
                    completed=summary["completed"], min_h=summary["min_h"])

@@ -22,8 +22,9 @@ The phases (the experiment in ``sim.experiment`` runs the same ones):
 
 A servo phase whose target stays out of sight longer than ``lost_timeout_s``, or that
 does not converge in ``servo_timeout_s``, and a move that does not arrive within
-``move_timeout_s``, end the task in ``failed``. Every scripted motion is a reference
-velocity that still passes through the safety filter.
+``move_timeout_s``, end the task in ``failed``; an operator's stop ends it in
+``stopped``. Every scripted motion is a reference velocity that still passes through the
+safety filter.
 """
 
 from __future__ import annotations
@@ -57,18 +58,18 @@ Y_D2_PX = (359.0, 258.0)
 #: the task's parameters are the ``[task]`` section
 TaskSettings = TaskConfig
 
-#: the phases in their order; ``failed`` can follow any of them
+#: the phases in their order; ``failed`` or ``stopped`` can follow any of them
 PHASES = (
     "excite", "servo_grasp", "approach", "grasp", "lift",
     "excite_place", "servo_place", "lower", "release", "retreat", "done",
 )
-FINAL_PHASES = frozenset({"done", "failed"})
+FINAL_PHASES = frozenset({"done", "failed", "stopped"})
 SERVO_PHASES = frozenset({"servo_grasp", "servo_place"})
 _AFTER_MOVE = {"approach": "grasp", "lift": "excite_place", "lower": "release", "retreat": "done"}
 
 
 class TaskEvent(NamedTuple):
-    """A transition: ``kind`` (``phase``, ``failed``, ``done``), the new phase, why, when [s]."""
+    """A transition: ``kind`` (``phase``, ``failed``, ``stopped``, ``done``), the new phase, why, when [s]."""
 
     kind: str
     phase: str
@@ -145,6 +146,13 @@ class TaskSequencer:
         self.features.track("place" if phase in ("excite_place", "servo_place", "lower", "release", "retreat")
                             else "object")
         self._go(phase, cause, t_s)
+
+    def stop(self, cause: str, t_s: float) -> None:
+        """End the task in ``stopped`` (an operator's stop: not a failure of the task)."""
+        if self.finished:
+            return
+        self.failure = cause
+        self._go("stopped", cause, t_s, kind="stopped")
 
     def fail(self, cause: str, t_s: float) -> None:
         """End the task in ``failed`` with ``cause`` (also for faults the service decides)."""
