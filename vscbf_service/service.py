@@ -391,6 +391,7 @@ class Service:
         self._stop_signal: int | None = None
         self._stop_cause = ""
         self._t0 = clock()
+        self._loop_started_s = self._t0
         self._task_time_s = 0.0
         self._last_cycle_s: float | None = None
         self._gripper: bool | None = None
@@ -547,6 +548,7 @@ class Service:
 
     def _loop(self) -> int:
         svc = self.cfg.service
+        self._loop_started_s = self.clock()
         while True:
             got = self.slot.take(svc.health_poll_s)
             now = self.clock()
@@ -682,7 +684,7 @@ class Service:
 
     def _check_frames(self, now: float) -> None:
         last = self.slot.last_arrival_s
-        age = math.inf if math.isnan(last) else now - last
+        age = now - (self._loop_started_s if math.isnan(last) else last)
         if age <= self.cfg.service.frame_timeout_s:
             return
         if self.fault is not None and self.fault.kind not in ("frames_stale", "camera_error"):
@@ -690,7 +692,7 @@ class Service:
         if self.slot.error:
             self._enter_fault("camera_error", f"camera: {self.slot.error}", now)
         elif self._moving or self.fault is None:
-            cause = "no frame yet" if math.isinf(age) else f"no frame for {age * 1e3:.0f} ms"
+            cause = f"no frame {'yet, ' if math.isnan(last) else ''}for {age * 1e3:.0f} ms"
             self._enter_fault("frames_stale", cause, now)
 
     def _watchdog(self, now: float) -> None:
