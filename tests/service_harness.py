@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import socket
 import threading
 import time
 from pathlib import Path
@@ -21,6 +20,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from service_process import free_port
 
 from drivers.camera.source import CameraSource
 from drivers.rtde.client import RTDEClient
@@ -31,11 +31,7 @@ from vscbf_service.frame import Frame
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+__all__ = ["FaultyCamera", "Harness", "StopLog", "free_port", "harness_config"]
 
 
 class FaultyCamera(CameraSource):

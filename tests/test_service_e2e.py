@@ -19,17 +19,8 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from service_harness import free_port
-
-
-def _listening(port: int) -> bool:
-    import socket
-
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-            return True
-    except OSError:
-        return False
+from service_process import free_port
+from service_process import listening as _listening
 
 
 @pytest.fixture

@@ -1,0 +1,31 @@
+"""``vscbf bench service``: one JSON object with the latency and the sustained camera rate."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+
+def test_bench_service_prints_latency_and_the_highest_rate_without_drops():
+    vscbf = Path(sys.executable).parent / "vscbf"
+    done = subprocess.run(
+        [str(vscbf), "bench", "service", "--seconds", "1.5", "--rates", "30", "60"],
+        capture_output=True, text=True, timeout=300, env={**os.environ, "MUJOCO_GL": "egl"},
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    out = json.loads(done.stdout)
+    for key in ("latency_p50_ms", "latency_p99_ms", "max_rate_hz"):
+        assert isinstance(out[key], float), key
+    assert 0.0 < out["latency_p50_ms"] <= out["latency_p99_ms"] < 1000.0
+    runs = {r["rate_hz"]: r for r in out["runs"]}
+    assert set(runs) == {30.0, 60.0}
+    for rate, r in runs.items():
+        assert r["cycles"] >= 0.8 * rate * 1.5 - 5  # the loop ran at the camera's rate
+        assert r["active_fraction"] > 0.0  # the real workload: the filter's constraint is active
+        assert r["faults"] == {} or set(r["faults"]) <= {"frames_stale", "robot_stale"}
+    sustained = [r for r, x in runs.items() if x["dropped"] == 0]
+    assert out["max_rate_hz"] == (max(sustained) if sustained else 0.0)
+    assert out["latency_p50_ms"] == runs[30.0]["latency_p50_ms"]
