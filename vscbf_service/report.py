@@ -396,10 +396,14 @@ def _image_size(config: Any, default: tuple[int, int] = (640, 480)) -> tuple[int
 
 
 def _run_mode(config: Any, summary: Any) -> str:
+    """The filter mode: the run's (experiment), the summary's, else the configuration's (service)."""
     for source in (config.get("run") if isinstance(config, Mapping) else None, summary):
         if isinstance(source, Mapping) and source.get("mode"):
             return str(source["mode"])
-    return ""
+    try:
+        return str(config["config"]["filter"]["mode"])
+    except (KeyError, TypeError):
+        return ""
 
 
 def run_figures(
