@@ -359,3 +359,31 @@ def test_a_bad_config_is_refused_before_anything_moves(tmp_path, mock_robot):
     proc = _start_service(bad_toml, tmp_path / "run2", "--once")
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 2 and "not valid TOML" in err
+
+
+def test_a_killed_service_loses_at_most_the_last_second_of_its_run_record(tmp_path, mock_robot):
+    import datetime as dt
+
+    run_dir = tmp_path / "run"
+    proc = _start_service(_service_config(tmp_path, mock_robot), run_dir)
+    try:
+        _wait_for_event(run_dir, "phase", proc, 60)
+        time.sleep(3.0)
+        killed_wall = time.time()
+        proc.kill()  # SIGKILL: no handler, no flush, no summary
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    assert not (run_dir / "summary.json").exists()
+    started = next(json.loads(line) for line in err.splitlines()
+                   if line.startswith("{") and json.loads(line).get("kind") == "started")
+    started_wall = dt.datetime.fromisoformat(started["t"]).timestamp()
+    events = [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()
+              if line.endswith("}")]
+    started_t_s = next(e["t_s"] for e in events if e["kind"] == "started")  # service time [s]
+    rec = load_run_record(run_dir)  # a line cut short by the kill is skipped
+    assert rec.t_s.size > 30
+    killed_t_s = started_t_s + (killed_wall - started_wall)  # the kill, in service time
+    assert rec.t_s[-1] >= killed_t_s - 1.0, (rec.t_s[-1], killed_t_s)
