@@ -33,6 +33,9 @@ invalid depth (obstacle)  stop; resumes when the obstacle's depth is valid again
 RTDE connection drops     stop through the secondary interface; exit status 3
 protective stop           stop; the task fails; ``--once`` exits with status 4, else the
                           service stays up holding the arm until it is stopped
+control program stopped   (its own watchdog) uploaded again, at most
+                          ``service.program_restarts`` times; status 3 after
+                          ``service.robot_recover_timeout_s``
 SIGTERM / SIGINT          stop, STOPPING=1, run record closed; status 0 (``--once``: 128+signal
                           unless the task was done)
 stop command (Zenoh)      stop; the task ends (``stopped``); status 0 (``--once``: 1)
