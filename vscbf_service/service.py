@@ -50,7 +50,6 @@ import logging
 import math
 import os
 import signal
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -60,11 +59,12 @@ from typing import Any
 
 import numpy as np
 
-from drivers.camera.source import CameraSource, EndOfStream, SourceState
+from drivers.camera.source import CameraSource
 from drivers.robot import RobotInterface, RobotMode, RobotState, RuntimeState, SafetyMode
+from vscbf_service.camera_thread import CameraThread, FrameSlot
 from vscbf_service.config import VscbfConfig
 from vscbf_service.core import ControlCore, ControlStep
-from vscbf_service.errors import CameraError, RobotConnectionError, VscbfError
+from vscbf_service.errors import RobotConnectionError, VscbfError
 from vscbf_service.frame import Frame
 from vscbf_service.kinematics import UR3Kinematics
 from vscbf_service.measurements import obstacle_measurements
@@ -73,7 +73,8 @@ from vscbf_service.run_dir import SUMMARY_FILE, write_run_metadata
 from vscbf_service.run_record import RECORD_FILE, BackgroundWriter
 from vscbf_service.sdnotify import SystemdNotifier
 from vscbf_service.task import FINAL_PHASES, TaskSequencer, TaskStep
-from vscbf_service.telemetry import Command, CycleContext, TelemetryPublisher, jpeg_thumbnail
+from vscbf_service.telemetry import Command, CycleContext, TelemetryPublisher
+from vscbf_service.thumbnail import ImageWorker
 
 log = logging.getLogger("vscbf.service")
 
@@ -98,224 +99,6 @@ _PROTECTIVE = frozenset({
     SafetyMode.PROTECTIVE_STOP, SafetyMode.ROBOT_EMERGENCY_STOP, SafetyMode.SYSTEM_EMERGENCY_STOP,
     SafetyMode.SAFEGUARD_STOP, SafetyMode.VIOLATION, SafetyMode.FAULT,
 })
-
-
-# --------------------------------------------------------------------------- camera driver
-
-
-class FrameSlot:
-    """The newest frame and when it arrived (host monotonic [s]); older untaken ones are dropped."""
-
-    def __init__(self) -> None:
-        self._cv = threading.Condition()
-        self._frame: Frame | None = None
-        self._joints: tuple[float, ...] | None = None
-        self._arrival_s = math.nan
-        self._seq = 0
-        self._taken_seq = 0
-        self.dropped = 0
-        self.received = 0
-        self.error: str = ""
-        self.ended = False
-        self._wakeups = 0
-
-    def put(self, frame: Frame, arrival_s: float, joints_rad: tuple[float, ...] | None = None) -> None:
-        """Keep ``frame`` (and the joint angles [rad] it was taken at, if known) and wake the loop."""
-        with self._cv:
-            if self._seq > self._taken_seq:
-                self.dropped += 1
-            self._frame, self._arrival_s, self._joints = frame, arrival_s, joints_rad
-            self._seq += 1
-            self.received += 1
-            self.error = ""
-            self._cv.notify_all()
-
-    def fail(self, message: str) -> None:
-        """The camera reported a fault (kept until the next frame)."""
-        with self._cv:
-            self.error = message
-            self._cv.notify_all()
-
-    def end(self) -> None:
-        """A finite source delivered its last frame."""
-        with self._cv:
-            self.ended = True
-            self._cv.notify_all()
-
-    def wake(self) -> None:
-        """Wake the loop without a frame (signals, commands)."""
-        with self._cv:
-            self._wakeups += 1
-            self._cv.notify_all()
-
-    def take(self, timeout_s: float) -> tuple[Frame, float, tuple[float, ...] | None] | None:
-        """The newest frame not yet taken, its arrival time and joints; waits at most ``timeout_s``."""
-        with self._cv:
-            if self._seq == self._taken_seq:
-                wakeups = self._wakeups
-                self._cv.wait_for(lambda: self._seq != self._taken_seq or self._wakeups != wakeups, timeout_s)
-            if self._seq == self._taken_seq or self._frame is None:
-                return None
-            self._taken_seq = self._seq
-            return self._frame, self._arrival_s, self._joints
-
-    @property
-    def last_arrival_s(self) -> float:
-        """When the newest frame arrived (NaN before the first)."""
-        return self._arrival_s
-
-
-class CameraThread:
-    """Reads ``source`` into a :class:`FrameSlot` in a thread; ``pace_hz`` paces an on-demand source."""
-
-    def __init__(self, source: CameraSource, slot: FrameSlot, *, pace_hz: float | None = None,
-                 clock: Callable[[], float] = time.monotonic, read_timeout_s: float = 1.0):
-        self.source = source
-        self.slot = slot
-        self.pace_hz = pace_hz
-        self.clock = clock
-        self.read_timeout_s = read_timeout_s
-        self._stop = threading.Event()
-        #: set when the source is open, streaming and warmed up (or failed to be)
-        self.ready = threading.Event()
-        self._go = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="camera", daemon=True)
-
-    def start(self) -> None:
-        """Start the thread: it opens and starts the source if needed, warms it up, then reads."""
-        if not self._thread.is_alive() and not self.ready.is_set():
-            self._thread.start()
-
-    def start_reading(self) -> None:
-        """Let the thread read frames (after its warm-up; :meth:`start` first)."""
-        self.start()
-        self._go.set()
-
-    def wait_ready(self, timeout_s: float) -> bool:
-        """Wait until the source is open, started and warmed up (or failed: see :attr:`slot`)."""
-        return self.ready.wait(timeout_s)
-
-    def stop(self, timeout_s: float = 2.0) -> None:
-        """Stop reading; the thread stops and closes the source on its way out."""
-        self._stop.set()
-        self._go.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout_s)
-
-    def _run(self) -> None:
-        try:
-            try:
-                if self.source.state is SourceState.CLOSED:
-                    self.source.open()
-                if self.source.state is SourceState.OPEN:
-                    self.source.start()
-                self.source.warm_up()
-            except Exception as error:
-                self.slot.fail(f"camera {self.source.name} did not start: {type(error).__name__}: {error}")
-                self.slot.end()
-                return
-            finally:
-                self.ready.set()
-            self._go.wait()  # no reads before the loop runs (the robot may not be connected yet)
-            self._read_loop()
-        finally:  # a source's resources (a GL context, a USB pipeline) belong to this thread
-            try:
-                self.source.stop()
-                self.source.close()
-            except Exception:
-                log.debug("camera close failed", exc_info=True)
-
-    def _read_loop(self) -> None:
-        period = 1.0 / self.pace_hz if self.pace_hz else 0.0
-        next_s = self.clock()
-        while not self._stop.is_set():
-            if period:
-                wait = next_s - self.clock()
-                if wait > 0 and self._stop.wait(wait):
-                    break
-                next_s = max(next_s + period, self.clock() - period)
-            try:
-                frame = self.source.read(self.read_timeout_s)
-            except EndOfStream:
-                self.slot.end()
-                return
-            except CameraError as error:
-                self.slot.fail(str(error))
-                self._stop.wait(0.05)
-                continue
-            except Exception as error:  # a driver bug must not kill the thread silently
-                self.slot.fail(f"{type(error).__name__}: {error}")
-                self._stop.wait(0.05)
-                continue
-            self.slot.put(frame, self.clock(), self.source.joint_positions_rad)
-
-
-# --------------------------------------------------------------------------- thumbnails
-
-
-class ImageWorker:
-    """Draws the overlays and encodes the JPEG thumbnail in a thread (one pending image at most)."""
-
-    def __init__(self, publisher: TelemetryPublisher, end_effector_px: tuple[float, ...]):
-        self.publisher = publisher
-        self.end_effector_px = end_effector_px
-        self._cv = threading.Condition()
-        self._pending: tuple[Any, ...] | None = None
-        self._closed = False
-        self._warned = False
-        self._thread = threading.Thread(target=self._run, name="thumbnail", daemon=True)
-        self._thread.start()
-
-    def offer(self, frame: Frame, result: PerceptionResult, y: np.ndarray | None, y_d: np.ndarray | None,
-              obstacles: dict[str, Any], t_s: float) -> None:
-        """Hand over one frame's overlay data (replaces a pending one)."""
-        with self._cv:
-            self._pending = (frame, result, y, y_d, obstacles, t_s)
-            self._cv.notify()
-
-    def close(self) -> None:
-        """Stop the thread."""
-        with self._cv:
-            self._closed = True
-            self._cv.notify()
-        self._thread.join(2.0)
-
-    def _run(self) -> None:
-        while True:
-            with self._cv:
-                self._cv.wait_for(lambda: self._pending is not None or self._closed)
-                if self._closed:
-                    return
-                item, self._pending = self._pending, None
-            assert item is not None
-            try:
-                jpeg, w, h = self._draw(*item)
-                self.publisher.publish_image(jpeg, t_s=item[5], width_px=w, height_px=h)
-            except Exception as error:  # never let a drawing error matter, but say so once
-                if not self._warned:
-                    self._warned = True
-                    log.warning("thumbnail failed (further failures not logged): %s", error, exc_info=True)
-
-    def _draw(self, frame: Frame, result: PerceptionResult, y: np.ndarray | None, y_d: np.ndarray | None,
-              obstacles: dict[str, Any], t_s: float) -> tuple[bytes, int, int]:
-        import cv2
-
-        img = cv2.cvtColor(np.asarray(frame.color), cv2.COLOR_RGB2BGR)
-        def px(v: Any) -> tuple[int, int]:
-            return (round(float(v[0])), round(float(v[1])))
-
-        for det in result.detections:
-            cv2.polylines(img, [np.round(det.corners).astype(np.int32)], True, (0, 200, 255), 2)
-        for name, obs in obstacles.items():  # ObstacleMeasurement: the disc the filter uses
-            c = px(obs.center_px)
-            cv2.circle(img, c, max(1, round(float(obs.radius_px))), (0, 0, 255), 2)
-            cv2.putText(img, name, (c[0] + 4, c[1] - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 255), 1)
-        cv2.drawMarker(img, px(self.end_effector_px), (255, 0, 255), cv2.MARKER_TILTED_CROSS, 16, 2)
-        if y_d is not None:
-            cv2.drawMarker(img, px(y_d), (0, 255, 0), cv2.MARKER_CROSS, 20, 2)
-        if y is not None:
-            cv2.circle(img, px(y), 5, (255, 200, 0), -1)
-        return jpeg_thumbnail(img), img.shape[1], img.shape[0]
 
 
 # --------------------------------------------------------------------------- the loop
