@@ -6,9 +6,11 @@ obstacle, send the command through :class:`~sim.sim_robot.SimRobot` (``speedj``)
 advance the physics by one period. The safety filter is active in every phase; the
 scripted motions pass through it as reference velocities.
 
-The task, phase by phase:
+The task is the service's own: :class:`vscbf_service.task.TaskSequencer` decides every
+cycle of :func:`run_paper_task` (``ClosedLoop.cycle(..., plan_with=sequencer)``), phase by
+phase:
 
-1. ``excite``: joint motions around the start pose (``sim.kinematic.excitation_command``)
+1. ``excite``: joint motions around the start pose (``vscbf_service.excitation``)
    fill the estimators' sample memories.
 2. ``servo_grasp``: servo the object's marker to y_d1 = [461, 460] (27a).
 3. ``approach``: a scripted Cartesian approach. The marker's centre is back-projected
@@ -16,10 +18,14 @@ The task, phase by phase:
    ground truth), and the flange is moved, tool axis vertical and the fingers aligned
    with the marker's edges, first above and then around the object.
 4. ``grasp``: close the gripper; ``lift``: straight up.
-5. ``servo_place``: the target estimator is reset and the place marker becomes the
-   target, servoed to y_d2 = [359, 258].
+5. ``excite_place``: the target estimator is reset and the place marker becomes the
+   target, measured during small joint motions; ``servo_place``: servoed to
+   y_d2 = [359, 258].
 6. ``lower``: a scripted approach that puts the object's bottom just above the
    place marker (back-projected like in 3); ``release``: open; ``retreat``: up.
+
+The campaign (``sim.campaign``) drives :meth:`ClosedLoop.excite` and
+:meth:`ClosedLoop.servo` directly for its place servo.
 
 A cycle whose measurement the core refuses, or whose step fails, commands zero
 velocity (fail closed) and is recorded with its reason.
@@ -61,13 +67,10 @@ from vscbf_service.motion import (
     back_project,
     cartesian_velocity,
     down_rotation,
-    flange_yaw,
-    marker_yaw_in_tool,
-    rz,
 )
 from vscbf_service.perception import Perception, PerceptionResult, PointResult
 from vscbf_service.run_record import RECORD_FILE, CycleRecord, RunRecorder
-from vscbf_service.task import Y_D1_PX, Y_D2_PX, TaskSettings
+from vscbf_service.task import Y_D1_PX, Y_D2_PX, TaskSequencer, TaskSettings
 
 __all__ = [
     "Y_D1_PX", "Y_D2_PX", "ClosedLoop", "ExperimentSettings", "back_project", "cartesian_velocity",
@@ -304,11 +307,16 @@ class ClosedLoop:
 
     def feature(self, point: PointResult) -> PointMeasurement | None:
         """The tracked feature point (:class:`~vscbf_service.measurements.FeatureTracker`)."""
-        first = self.features.corner_index is None
         meas = self.features(point, self.last_frame)
-        if first and self.features.corner_index is not None and point.detection is not None:
-            self._corner_local_m = self._corner_in_object(point.detection.corners[self.features.corner_index])
+        self._register_corner(point)
         return meas
+
+    def _register_corner(self, point: PointResult) -> None:
+        """Ground truth of the object's feature point, once the tracker has chosen its corner."""
+        idx = self.features.corner_index
+        if (self._corner_local_m is None and idx is not None and self.tracked == "object"
+                and point.detection is not None):
+            self._corner_local_m = self._corner_in_object(point.detection.corners[idx])
 
     def _corner_in_object(self, y_px: np.ndarray) -> np.ndarray:
         """The feature point in the object frame [m], through the corner projecting nearest ``y_px``.
@@ -379,14 +387,30 @@ class ClosedLoop:
         y_d_px: np.ndarray | None = None,
         u_reference: np.ndarray | None = None,
         controller: Controller | None = None,
+        plan_with: TaskSequencer | None = None,
     ) -> CycleOutcome:
-        """One control cycle: perceive, control (core or ``controller``), command, advance 1/rate."""
+        """One control cycle: perceive, control (core or ``controller``), command, advance 1/rate.
+
+        With ``plan_with`` the task sequencer decides the cycle (its phase, desired pixel or
+        reference velocity, gripper, tracked marker): the service's task, in the simulation.
+        """
         st = self.stats
         t_cycle = time.perf_counter()
         result = self.perceive()
         c_meas, t_meas = time.process_time(), time.perf_counter()
-        point = result.target if self.tracked == "object" else result.place
-        target = self.feature(point)
+        if plan_with is not None:
+            plan = plan_with.step(self.sim.time_s, self.q, result, self.last_frame)
+            if plan.reset_target:
+                self.track(plan_with.features.which)
+            if plan.gripper is not None and plan.gripper != self.robot.gripper_closed:
+                self.robot.set_gripper(plan.gripper)
+            phase, y_d_px, u_reference = plan.phase, plan.y_d_px, plan.u_reference_rad_s
+            point = result.target if self.tracked == "object" else result.place
+            target = plan.target
+            self._register_corner(point)
+        else:
+            point = result.target if self.tracked == "object" else result.place
+            target = self.feature(point)
         obstacles = obstacle_measurements(result, self.obstacle_names, self.size_px)
         if self.noise is not None:
             target, obstacles = self.noise(target, obstacles)
@@ -541,22 +565,6 @@ class ClosedLoop:
                 return ServoResult(True, last_dy, self.sim.time_s - start - s.hold_s, "")
         return ServoResult(False, last_dy, math.nan, "timeout")
 
-    def move_to(self, phase: str, p_goal: np.ndarray, R_goal: np.ndarray) -> bool:
-        """A scripted flange motion through the safety filter; True when it arrived."""
-        s = self.settings
-        start = self.sim.time_s
-        while self.sim.time_s - start < s.move_timeout_s:
-            u_ref, err = cartesian_velocity(self.kin, self.q, p_goal, R_goal, s)
-            if err < s.move_tolerance_m:
-                return True
-            self.cycle(phase, u_reference=u_ref)
-        return False
-
-    def wait(self, phase: str, duration_s: float) -> None:
-        """Hold still (zero reference through the filter) for ``duration_s`` [s]."""
-        for _ in range(max(1, round(duration_s / self.dt))):
-            self.cycle(phase, u_reference=np.zeros(6))
-
 
 @dataclass(frozen=True)
 class ServoResult:
@@ -591,26 +599,29 @@ def run_paper_task(
     s = settings or ExperimentSettings()
     record = out_dir / RECORD_FILE if out_dir is not None else None
     loop = ClosedLoop(cfg, spec, record_path=record, settings=s)
+    task = TaskSequencer(dataclasses.replace(cfg, task=s), loop.kin, loop.size_px)
+    task.features = loop.features  # one tracker: the ground truth follows the task's corner
     wall0 = time.perf_counter()
-    failure = ""
-    grasp = place = ServoResult(False, math.nan, math.nan, "not run")
-    placed = False
+    # every phase has its own time-out; this bounds the whole run on top of them
+    limit_s = cfg.loop.excitation_s + s.place_excitation_s + 2 * s.servo_timeout_s + 6 * s.move_timeout_s + 10
     try:
-        loop.excite()
-        grasp = loop.servo("servo_grasp", np.array(s.y_d1_px))
-        failure = _grasp(loop) if grasp.converged else f"servo to y_d1: {grasp.reason}"
-        if not failure:
-            loop.track("place")
-            place = loop.servo("servo_place", np.array(s.y_d2_px))
-            if not place.converged:
-                failure = f"servo to y_d2: {place.reason}"
-            else:
-                failure = _place(loop)
-                placed = not failure and _is_placed(loop)
+        while not task.finished and loop.sim.time_s < limit_s:
+            loop.cycle("", plan_with=task)
+        for _ in range(max(1, round(0.3 / loop.dt))):  # settle with the arm held still
+            loop.cycle("done", u_reference=np.zeros(6))
     finally:
         wall = time.perf_counter() - wall0
         loop.robot.stopj(s.accel_rad_s2)
         loop.close()
+    failure = task.failure if task.phase != "done" else ""
+    if not task.finished:
+        failure = f"{task.phase}: not done within {limit_s:g} s"
+    placed = task.phase == "done" and _is_placed(loop)
+    nan = (math.nan, math.nan)
+    grasp_err, grasp_t = task.servo_results.get("servo_grasp", nan)
+    place_err, place_t = task.servo_results.get("servo_place", nan)
+    grasp = ServoResult("servo_grasp" in task.servo_results, grasp_err, grasp_t, "")
+    place = ServoResult("servo_place" in task.servo_results, place_err, place_t, "")
     st = loop.stats
     errors = [e for e in (grasp.final_error_px, place.final_error_px) if not math.isnan(e)]
     summary: dict[str, object] = {
@@ -658,53 +669,6 @@ def _finding(st: LoopStats, contacts: ContactCounter) -> str:
             "h >= 0 held in every cycle with a contact, yet the true clearance reached zero: "
             "geometry that the paper's h (a disc about y_xi and the depth margin d_s) does not protect"
         )
-    return ""
-
-
-def _grasp(loop: ClosedLoop) -> str:
-    """Approach the object along the measurements, close the gripper, lift. '' or why not."""
-    s = loop.settings
-    out = loop.cycle("approach", u_reference=np.zeros(6))
-    point = out.perception.target
-    meas = point_measurement(point)  # the marker's centre, the middle of the object's top
-    if meas is None:
-        return "approach: object marker not measured"
-    top = back_project(loop.cfg, loop.kin, loop.q, meas)
-    R_now, _ = loop.kin.flange_pose(loop.q)
-    R_goal = down_rotation(flange_yaw(R_now)) @ rz(marker_yaw_in_tool(point))
-    grip = top - R_goal @ np.array([0.0, 0.0, s.grasp_depth_in_tool_m])
-    above = grip + np.array([0.0, 0.0, s.pregrasp_height_m])
-    if not loop.move_to("approach", above, R_goal) or not loop.move_to("approach", grip, R_goal):
-        return "approach: did not arrive"
-    loop.robot.set_gripper(True)
-    loop.wait("grasp", s.gripper_s)
-    _, p = loop.kin.flange_pose(loop.q)
-    if not loop.move_to("lift", p + np.array([0.0, 0.0, s.lift_m]), R_goal):
-        return "lift: did not arrive"
-    return ""
-
-
-def _place(loop: ClosedLoop) -> str:
-    """Lower the object onto the place marker, release, retreat. '' or why not."""
-    s = loop.settings
-    out = loop.cycle("lower", u_reference=np.zeros(6))
-    if out.target is None:
-        return "lower: place marker not measured"
-    pad = back_project(loop.cfg, loop.kin, loop.q, out.target)
-    R_now, _ = loop.kin.flange_pose(loop.q)
-    R_goal = down_rotation(flange_yaw(R_now))
-    depth = s.grasp_depth_in_tool_m + loop.spec.object.size_m[2] + s.release_gap_m
-    goal = pad + np.array([0.0, 0.0, depth])
-    if not loop.move_to("lower", goal + np.array([0.0, 0.0, 0.03]), R_goal) or not loop.move_to(
-        "lower", goal, R_goal
-    ):
-        return "lower: did not arrive"
-    loop.robot.set_gripper(False)
-    loop.wait("release", s.gripper_s)
-    _, p = loop.kin.flange_pose(loop.q)
-    if not loop.move_to("retreat", p + np.array([0.0, 0.0, s.retreat_m]), R_goal):
-        return "retreat: did not arrive"
-    loop.wait("done", 0.3)
     return ""
 
 

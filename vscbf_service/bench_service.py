@@ -76,23 +76,27 @@ class FrameBank(CameraSource):
 def record_bank(cfg: VscbfConfig, n_frames: int = 120) -> list[tuple[Frame, tuple[float, ...]]]:
     """The frames of the place servo of a rendered closed-loop run, with their joint angles."""
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from sim.experiment import ClosedLoop, ExperimentSettings, _grasp
+    import dataclasses as dc
+
+    from sim.experiment import ClosedLoop, ExperimentSettings
     from sim.scene import load_scene
+    from vscbf_service.task import TaskSequencer
 
     spec = load_scene("paper")
     settings = ExperimentSettings()
     loop = ClosedLoop(cfg, spec, settings=settings)
+    task = TaskSequencer(dc.replace(cfg, task=settings), loop.kin, loop.size_px)
+    task.features = loop.features
     bank: list[tuple[Frame, tuple[float, ...]]] = []
     try:
-        loop.excite()
-        grasp = loop.servo("servo_grasp", np.array(settings.y_d1_px))
-        if not grasp.converged or _grasp(loop):
-            raise RuntimeError("the closed loop did not reach the place servo; no frames to replay")
-        loop.track("place")
-        y_d = np.array(settings.y_d2_px)
-        for _ in range(n_frames):  # the servo's first seconds: the filter is at work
+        while task.phase != "servo_place" and not task.finished and loop.sim.time_s < 120.0:
+            loop.cycle("", plan_with=task)
+        if task.phase != "servo_place":
+            why = task.failure or task.phase
+            raise RuntimeError(f"the closed loop did not reach the place servo ({why})")
+        while len(bank) < n_frames and task.phase == "servo_place":  # its first seconds: filter at work
             q = tuple(float(v) for v in loop.q)
-            loop.cycle("servo_place", y_d_px=y_d)
+            loop.cycle("", plan_with=task)
             assert loop.last_frame is not None
             bank.append((loop.last_frame, q))
     finally:
