@@ -428,6 +428,11 @@ class ServiceConfig:
     robot_recover_timeout_s: float = 10.0
     #: deceleration of every stop the service commands [rad/s²]
     stop_decel_rad_s2: float = 4.0
+    #: the interpreter's thread switch interval [s] (``sys.setswitchinterval``; Python's
+    #: default 0.005). A thread back from OpenCV, MuJoCo or a socket waits up to this long for
+    #: the GIL while another thread computes: shorter keeps the loop's stages from queueing
+    #: behind the camera and RTDE threads
+    gil_switch_interval_s: float = 0.0005
     #: SCHED_FIFO priority of the control loop's thread (1..99; 0: the normal scheduler),
     #: set after every other thread has started so that none inherits it
     realtime_priority: int = 0
@@ -449,6 +454,9 @@ class ServiceConfig:
                      "mock_robot_start_timeout_s"):
             if getattr(self, name) <= 0:
                 raise ctx.error(f"{key}.{name}", f"must be > 0, got {getattr(self, name)}")
+        if not 1e-5 <= self.gil_switch_interval_s <= 0.1:
+            raise ctx.error(f"{key}.gil_switch_interval_s",
+                            f"must be in [1e-5, 0.1] s, got {self.gil_switch_interval_s}")
         if not 0 <= self.realtime_priority <= 99:
             raise ctx.error(f"{key}.realtime_priority", f"must be in 0..99, got {self.realtime_priority}")
         if self.health_poll_s > 0.05:

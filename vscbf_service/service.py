@@ -50,6 +50,7 @@ import logging
 import math
 import os
 import signal
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -300,6 +301,8 @@ class Service:
         self.notifier.ready(f"running: {self.task.phase}")
         self._status()
         self._realtime()
+        switch_interval_s = sys.getswitchinterval()
+        sys.setswitchinterval(self.cfg.service.gil_switch_interval_s)
         try:
             status = self.exit_status = self._loop()
         except BaseException as error:  # a bug: stop the arm, keep the record, re-raise
@@ -308,6 +311,7 @@ class Service:
             self.exit_status = EXIT_TASK_FAILED
             raise
         finally:
+            sys.setswitchinterval(switch_interval_s)
             self._shutdown()
         return status
 
