@@ -726,5 +726,7 @@ def test_the_stop_button_stops_the_robot(browser, page, shots):
                                timeout=5000)
         page.wait_for_function("document.getElementById('events').textContent.includes('received stop')",
                                timeout=5000)
-        assert "sent stop to ur3" in _text(page, "cmd-result")
+        # the button's own report comes when the page's request returns (it may trail the robot)
+        page.wait_for_function(
+            "document.getElementById('cmd-result').textContent.includes('sent stop to ur3')", timeout=5000)
         shots(page, "stopped")

@@ -404,7 +404,9 @@ def test_the_stop_button_stops_the_arm_and_the_service(stack, page, shots):
     assert summary["end_reason"] == "stop command" and summary["exit_status"] == 0, summary
     assert summary["task_state"] == "stopped" and summary["failure"] == "stopped by command", summary
     # the page: the command went out, the service answered, then its session closed
-    assert f"sent stop to {stack.robot}" in _text(page, "cmd-result")
+    page.wait_for_function(
+        f"document.getElementById('cmd-result').textContent.includes('sent stop to {stack.robot}')",
+        timeout=5000)
     page.wait_for_function("document.getElementById('events').textContent.includes('received stop')",
                            timeout=5000)
     page.wait_for_function("document.getElementById('events').textContent.includes('stop command')",
