@@ -654,9 +654,9 @@ def test_page_loads_and_its_plots_advance_with_live_data(browser, page, shots):
         for plot in ("plot-dy", "plot-u-0", "plot-u-5", "plot-solve"):
             assert float(page.evaluate(f"document.getElementById('{plot}').dataset.points")) > 10, plot
         page.wait_for_function("!document.getElementById('thumb').hidden", timeout=5000)
-        # the <img> shows once its source is set; its size is known once the JPEG is decoded
-        page.wait_for_function("document.getElementById('thumb').naturalWidth > 0", timeout=5000)
-        assert page.evaluate("document.getElementById('thumb').naturalWidth") == 320
+        # the <img> shows once its source is set; its size is known once a JPEG is decoded, and
+        # is 0 again while the next one loads: wait for a decoded one of the published width
+        page.wait_for_function("document.getElementById('thumb').naturalWidth === 320", timeout=5000)
         assert _text(page, "task-state") == "servo"
         assert _text(page, "v-solver") == "solved"
         assert "read-only" in _text(page, "cmd-readonly")
