@@ -29,7 +29,6 @@ import dataclasses
 import math
 import os
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -110,16 +109,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-def _listening(port: int) -> bool:
-    import socket
-
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-            return True
-    except OSError:
-        return False
 
 
 def _run_at(cfg: VscbfConfig, bank: list[tuple[Frame, tuple[float, ...]]], rate_hz: float, seconds: float,
@@ -211,20 +200,11 @@ def bench_service(
                                       listen=(f"tcp/127.0.0.1:{_free_port()}",)),
         service=dataclasses.replace(cfg.service, log_format="text"),
     )
-    mock = subprocess.Popen(
-        [sys.executable, "-c", "import sys; from sim.mock_robot.cli import main; sys.exit(main())",
-         "--rtde-port", str(ports["rtde"]), "--secondary-port", str(ports["secondary"]),
-         "--dashboard-port", str(ports["dashboard"]), "--realtime-port", "0", "--backend", "kinematic",
-         "--scene", "paper", "--start-running"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )
+    from vscbf_service.run_cli import launch_mock_robot
+
+    mock = launch_mock_robot(cfg, "kinematic", "paper", 30.0, quiet=True)
     runs = []
     try:
-        deadline = time.monotonic() + 30
-        while not _listening(ports["rtde"]):
-            if mock.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError("the mock robot did not start")
-            time.sleep(0.1)
         with tempfile.TemporaryDirectory(prefix="vscbf-bench-") as tmp:
             for r in sorted({rate_hz, *rates_hz}):
                 runs.append(_run_at(cfg, bank, r, seconds, Path(tmp) / f"rate-{r:g}"))

@@ -87,17 +87,31 @@ def start_mock_robot(cfg: VscbfConfig, config_path: Path) -> subprocess.Popen[by
         raise ConfigError(
             f"start_mock_robot needs rtde.host 127.0.0.1, got {r.host!r}", key="service.start_mock_robot"
         )
-    scene = _resolve(svc.scene, config_path)
+    log.info("starting the mock robot on 127.0.0.1:%d", r.rtde_port, extra={"event": {"kind": "mock_robot"}})
+    return launch_mock_robot(cfg, svc.mock_robot_backend, _resolve(svc.scene, config_path),
+                             svc.mock_robot_start_timeout_s)
+
+
+def launch_mock_robot(
+    cfg: VscbfConfig, backend: str, scene: str, timeout_s: float, *, quiet: bool = False
+) -> subprocess.Popen[bytes]:
+    """Start ``vscbf mock-robot`` on 127.0.0.1 at ``cfg.rtde``'s ports; return once it listens.
+
+    ``backend`` ``mujoco`` or ``kinematic``; ``scene`` its scene (the start pose for the
+    kinematic one); ``quiet`` discards its output. Raises RobotConnectionError if it exits
+    or does not listen within ``timeout_s`` [s].
+    """
+    r = cfg.rtde
     cmd = [
         sys.executable, "-c", "import sys; from sim.mock_robot.cli import main; sys.exit(main())",
         "--host", "127.0.0.1", "--rtde-port", str(r.rtde_port), "--secondary-port", str(r.secondary_port),
         "--dashboard-port", str(r.dashboard_port), "--realtime-port", "0",
-        "--backend", svc.mock_robot_backend, "--start-running",
+        "--backend", backend, "--scene", scene, "--start-running",
     ]
-    cmd += ["--scene", scene]
-    log.info("starting the mock robot on 127.0.0.1:%d", r.rtde_port, extra={"event": {"kind": "mock_robot"}})
-    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, env={**os.environ, "MUJOCO_GL": "egl"})
-    deadline = time.monotonic() + svc.mock_robot_start_timeout_s
+    out = subprocess.DEVNULL if quiet else None
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=out,
+                            env={**os.environ, "MUJOCO_GL": "egl"})
+    deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise RobotConnectionError(f"the mock robot exited with status {proc.returncode} on start")
@@ -105,8 +119,7 @@ def start_mock_robot(cfg: VscbfConfig, config_path: Path) -> subprocess.Popen[by
             return proc
         time.sleep(0.1)
     proc.terminate()
-    raise RobotConnectionError(f"the mock robot did not listen on {r.rtde_port} within "
-                               f"{svc.mock_robot_start_timeout_s:g} s")
+    raise RobotConnectionError(f"the mock robot did not listen on {r.rtde_port} within {timeout_s:g} s")
 
 
 def _resolve(name: str, config_path: Path) -> str:
@@ -138,7 +151,7 @@ def build_camera(cfg: VscbfConfig, config_path: Path, robot: Any) -> tuple[Any, 
     return RecordingSource(_resolve(svc.recording, config_path), real_time=svc.replay_realtime), None, None
 
 
-def new_run_dir(cfg: VscbfConfig, config_path: Path) -> Path:
+def new_run_dir(cfg: VscbfConfig) -> Path:
     """``service.run_dir/<UTC time>-<robot>`` (relative run_dir: to the working directory)."""
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%S.%fZ")
     return Path(cfg.service.run_dir) / f"{stamp}-{cfg.telemetry.robot}"
@@ -157,7 +170,7 @@ def run_service(
 
     listener = setup_logging(cfg.service.log_format, cfg.service.log_level)
     notifier = SystemdNotifier()
-    run_dir = run_dir if run_dir is not None else new_run_dir(cfg, config_path)
+    run_dir = run_dir if run_dir is not None else new_run_dir(cfg)
     mock = robot = camera = telemetry = None
     status = EXIT_ROBOT_LOST
     service: Service | None = None

@@ -237,8 +237,7 @@ class Service:
         except (RobotConnectionError, VscbfError) as error:
             log.warning("speed stop not sent (%s): %s", cause, error)
             return self._stop_out_of_band(cause)
-        with_zero = np.zeros(6)
-        self.core.command_applied(with_zero)
+        self.core.command_applied(np.zeros(6))
         return self.clock()
 
     def _stop_out_of_band(self, cause: str) -> float:
