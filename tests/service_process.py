@@ -39,7 +39,8 @@ def listening(port: int) -> bool:
         return False
 
 
-def wait_for(predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.02) -> bool:
+def wait_for(predicate: Callable[[], bool], timeout_s: float = 10.0, poll_s: float = 0.005) -> bool:
+    """Whether ``predicate`` became true within ``timeout_s`` [s], polled every ``poll_s`` [s]."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if predicate():

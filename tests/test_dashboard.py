@@ -11,18 +11,18 @@ import json
 import math
 import os
 import shutil
-import socket
 import threading
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from service_process import free_port, wait_for
 
 from vscbf_service.core import ControlStep
 from vscbf_service.dashboard import (
@@ -61,19 +61,6 @@ WAIT_S = 10.0
 DASHBOARD_ZID = "d45b0a1d"
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def wait_for(predicate: Callable[[], bool], timeout_s: float = WAIT_S, poll_s: float = 0.01) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(poll_s)
-    return predicate()
 
 
 def make_step(t: float = 0.0, h_box: float = 0.1) -> ControlStep:

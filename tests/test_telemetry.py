@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 import subprocess
 import sys
 import textwrap
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 import zenoh
+from service_process import free_port, wait_for
 
 from vscbf_service.core import ControlStep
 from vscbf_service.errors import ConfigError
@@ -47,19 +47,6 @@ ROOT = Path(__file__).resolve().parent.parent
 WAIT_S = 10.0  # upper bound of every wait; a pass is usually milliseconds
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def wait_for(predicate: Callable[[], bool], timeout_s: float = WAIT_S, poll_s: float = 0.005) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(poll_s)
-    return predicate()
 
 
 def make_step(i: int = 0, h: float = 0.1) -> ControlStep:
