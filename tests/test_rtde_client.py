@@ -131,6 +131,18 @@ def test_connect_streams_the_state_and_runs_the_program(client, robot):
     assert client.packages_received - n > 30  # loose: 500 Hz nominal
 
 
+def test_state_at_is_the_newest_state_received_by_then(client, robot):
+    time.sleep(0.1)
+    mid = time.monotonic()
+    time.sleep(0.05)
+    at = client.state_at(mid)
+    assert at is not None and at.received_monotonic_s <= mid
+    newer = client.latest_state()
+    assert newer is not None and newer.received_monotonic_s > mid
+    assert mid - at.received_monotonic_s < 0.05  # the last one before it, not an old one
+    assert client.state_at(mid - 10.0) is None  # older than the kept history
+
+
 def test_speedj_moves_the_joints_at_the_commanded_velocity(client, robot):
     qd_cmd = (0.3, -0.2, 0.0, 0.0, 0.0, 0.5)
     t_end = time.monotonic() + 0.6

@@ -346,12 +346,9 @@ class RTDEClient(RobotInterface):
 
         For matching a camera frame to the joint angles at its arrival.
         """
-        with self._lock:
-            history = list(self._history)
-        for st in reversed(history):
-            if st.received_monotonic_s <= monotonic_s:
-                return st
-        return None
+        with self._lock:  # newest first: the frame's state is a few samples back at most
+            older = (st for st in reversed(self._history) if st.received_monotonic_s <= monotonic_s)
+            return next(older, None)
 
     def state(self) -> RobotState:
         """Return the newest state; raise RobotConnectionError if the link failed or none came."""
