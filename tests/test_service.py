@@ -91,8 +91,12 @@ def check_stop_timing(h: Harness, kind: str, fault_s: float) -> dict[str, float]
     data = fault_event(h, kind, after_s=fault_s - FRAME_PERIOD_S)
     t0 = h.service._t0
     detected = t0 + data["detected_s"]
-    stop = h.stops.first_after(detected - 1e-6)
-    assert stop is not None, f"no stop reached the robot after the {kind} detection"
+    # the service sets its fault after sending the stop; the mock's receiver thread may not
+    # have read it yet, so wait (bounded) for its arrival, whose time is what is asserted
+    deadline = time.monotonic() + 1.0
+    while (stop := h.stops.first_after(detected - 1e-6)) is None and time.monotonic() < deadline:
+        time.sleep(0.002)
+    assert stop is not None, f"no stop reached the robot within 1 s of the {kind} detection"
     from_fault = stop[0] - fault_s  # until the robot has it
     from_detection = data["stop_sent_s"] - data["detected_s"]  # until the service sent it
     assert from_fault <= 0.100, f"{kind}: stop reached the robot {from_fault * 1e3:.1f} ms after the fault"
