@@ -28,6 +28,8 @@ from service_process import VSCBF, ServiceProcess, SimConfig, listening, unique_
 #: the unit's WatchdogSec=2s: the service must ping every 1 s
 WATCHDOG_USEC = 2_000_000
 PING_S = WATCHDOG_USEC / 2e6
+#: the longest a phase change's STATUS= may take to arrive [s] (well under PING_S)
+STATUS_LAG_S = 0.2
 
 pytestmark = pytest.mark.skipif(not VSCBF.exists(), reason="the venv's vscbf entry point is absent")
 
@@ -181,10 +183,14 @@ def test_status_follows_each_phase_change_at_once(tmp_path, systemd):
         pytest.skip("a fault came with the change to servo_grasp")
     for change in judged:
         phase, at_s = change["data"]["phase"], offset_s + change["t_s"]
-        shown = [d.get("STATUS") or "" for d in got if d.get("STATUS") is not None
-                 and at_s - 0.002 <= d.t_s <= at_s + 0.05]
-        assert any(s.split(" ")[0] == phase for s in shown), (
-            f"no STATUS= naming {phase} within 50 ms of the change ({at_s - got[0].t_s:.2f} s after READY); "
+        # "at once": sent in the cycle of the change, not with the next watchdog ping (PING_S
+        # later). Both ends are timed by busy processes on a shared machine, and the clock offset
+        # comes from READY=1's own arrival (itself late by up to that much): ±0.2 s of slack.
+        naming = [d.t_s - at_s for d in got if (d.get("STATUS") or "").split(" ")[0] == phase]
+        assert any(abs(lag) <= STATUS_LAG_S for lag in naming), (
+            f"no STATUS= naming {phase} within {STATUS_LAG_S * 1e3:.0f} ms of the change "
+            f"({at_s - got[0].t_s:.2f} s after READY); those naming it came at "
+            f"{[round(lag * 1e3, 1) for lag in naming]} ms; "
             f"STATUS= lines: {[d.get('STATUS') for d in got if d.get('STATUS') is not None]}")
 
 
