@@ -194,6 +194,29 @@ def test_invalid_depth_over_an_obstacle_stops_the_arm(harness):
     print("invalid depth:", timing)
 
 
+def test_the_periodic_whole_frame_marker_searches_run_off_the_control_path(harness):
+    # service.marker_search = background (the default): the loop tracks markers in their
+    # regions and searches a whole frame only when a tracked one is not found there; the
+    # obstacles entering the view are found by the worker, and measured by the loop
+    h = harness.start()
+    assert h.service.marker_search is not None
+    h.wait_for(lambda: h.service.stats.cycles > 90 and h.service.stats.min_h < math.inf, 60,
+               "90 cycles with an obstacle measured")
+    cycles = h.service.stats.cycles
+    in_loop = h.service.perception.whole_frame_searches
+    background = h.service.marker_search.searches
+    print(f"{cycles} cycles: {in_loop} whole-frame searches in the loop, {background} in the background")
+    assert background >= cycles // 3 - 5  # every search_every-th frame (a few superseded at most)
+    assert in_loop <= 1 + cycles // 10, "inline would search every third frame in the loop"
+    assert h.service.marker_search.error == ""
+    h.service.request_stop("test over")
+    assert h.join() == (1 if h.service.once else 0)  # stopped before the task was done
+    assert not h.service.marker_search._thread.is_alive()
+    summary = json.loads((h.run_dir / "summary.json").read_text())
+    assert summary["background_searches"] >= background
+    assert summary["loop_whole_frame_searches"] >= in_loop
+
+
 def test_a_dropped_rtde_connection_stops_the_arm_out_of_band_and_exits_3(harness):
     h = harness.start()
     h.wait_for(lambda: moving(h), 40, "the arm moving")

@@ -433,6 +433,10 @@ class ServiceConfig:
     #: the GIL while another thread computes: shorter keeps the loop's stages from queueing
     #: behind the camera and RTDE threads
     gil_switch_interval_s: float = 0.0005
+    #: where the periodic whole-frame marker searches run: on a worker thread once the
+    #: frame's command is sent (``background``: the frame's latency is its tracking alone),
+    #: or in the frame's perception (``inline``, as the simulated experiments run it)
+    marker_search: Literal["background", "inline"] = "background"
     #: SCHED_FIFO priority of the control loop's thread (1..99; 0: the normal scheduler),
     #: set after every other thread has started so that none inherits it
     realtime_priority: int = 0

@@ -40,11 +40,12 @@ previous frame's markers (:func:`detect_in_regions`), the same way.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 from functools import lru_cache
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import cv2
 import numpy as np
@@ -238,7 +239,9 @@ _MIN_DECODABLE_MODULE_PX = 2.0
 _CROP_MARGIN_PX = 20
 
 
-@lru_cache(maxsize=4)
+_detectors = threading.local()
+
+
 def _detector(kind: str = "full") -> Any:
     """OpenCV's detector for full-resolution images, the ``"scaled"`` image or ``"crop"``s.
 
@@ -247,8 +250,15 @@ def _detector(kind: str = "full") -> Any:
     30 px at full resolution; OpenCV's full-resolution default is 3, 13 and 23 px). The
     crop detector thresholds with 13 and 23 px. A 3 px window is the expensive one: it
     makes a contour of nearly every bit, and every contour is a candidate to identify.
+    One per thread and kind: the background marker search detects beside the loop.
     """
-    return cv2.aruco.ArucoDetector(_dictionary(), _detector_parameters(kind))
+    cache: dict[str, Any] | None = getattr(_detectors, "by_kind", None)
+    if cache is None:
+        cache = _detectors.by_kind = {}
+    detector = cache.get(kind)
+    if detector is None:
+        detector = cache[kind] = cv2.aruco.ArucoDetector(_dictionary(), _detector_parameters(kind))
+    return detector
 
 
 @lru_cache(maxsize=1)
@@ -898,6 +908,34 @@ def foreground_labels(
 # --------------------------------------------------------------------------- per frame
 
 
+class SearchSource(Protocol):
+    """Where :class:`Perception` takes finished background searches from (:mod:`marker_search`)."""
+
+    def take(self) -> _FinishedSearch | None:
+        """The newest finished search not taken yet, or None."""
+        ...
+
+    def clear(self) -> None:
+        """Forget what is waiting and what finished."""
+        ...
+
+
+class _FinishedSearch(Protocol):
+    @property
+    def detections(self) -> Sequence[MarkerDetection]: ...
+
+
+def _with_new_markers(
+    tracked: Sequence[MarkerDetection], found: Sequence[MarkerDetection]
+) -> list[MarkerDetection]:
+    """``tracked``, and the markers of ``found`` (an older frame's search) whose ids are not tracked."""
+    ids = {d.marker_id for d in tracked}
+    new = [d for d in found if d.marker_id not in ids]
+    if not new:
+        return list(tracked)
+    return sorted([*tracked, *new], key=lambda d: (d.marker_id, d.centre[1], d.centre[0]))
+
+
 class Perception:
     """Per-frame perception for configured marker ids (target, place, obstacles).
 
@@ -914,6 +952,13 @@ class Perception:
     from the previous frame's (:func:`fit_support_plane`), by RANSAC on those
     full-resolution frames and whenever tracking fails. Call :meth:`reset` between
     unrelated frame sequences.
+
+    With a ``searcher`` (:class:`marker_search.BackgroundMarkerSearch`) the periodic
+    whole-frame searches leave the frame's perception: every frame is tracked in its
+    regions of interest, the markers a finished background search found that are not
+    tracked join them, and only a tracked marker not found in its region (or nothing
+    tracked) makes the frame search the whole frame. The caller offers each frame to the
+    searcher once its command is sent (:attr:`tracked` are the markers to pass).
     """
 
     def __init__(
@@ -922,6 +967,7 @@ class Perception:
         place_id: int,
         obstacle_ids: Sequence[int],
         config: PerceptionConfig | None = None,
+        searcher: SearchSource | None = None,
     ):
         ids = [target_id, place_id, *obstacle_ids]
         if len(set(ids)) != len(ids):
@@ -936,6 +982,14 @@ class Perception:
         self._frames = 0
         self._hints: list[MarkerDetection] = []
         self._plane: InverseDepthPlane | None = None
+        self.searcher = searcher
+        #: frames whose own whole-frame search ran (inline periodic ones included)
+        self.whole_frame_searches = 0
+
+    @property
+    def tracked(self) -> tuple[MarkerDetection, ...]:
+        """The markers found in the last frame."""
+        return tuple(self._hints)
 
     def __call__(self, frame: Frame) -> PerceptionResult:
         """Detect, measure and classify every configured marker in ``frame``."""
@@ -945,12 +999,20 @@ class Perception:
         every = cfg.full_detection_every
         fresh = every > 0 and k % every == 0  # full resolution, plane by RANSAC
         detections: list[MarkerDetection] | None = None
-        if fresh:
+        if self.searcher is not None:
+            found = self.searcher.take()
+            if found is not None:
+                self._hints = _with_new_markers(self._hints, found.detections)
+            if self._hints:
+                detections = detect_in_regions(frame, self._hints, cfg.border_px, cfg.detection_scale)
+        elif fresh:
             detections = detect_markers(frame, cfg.border_px, 1.0)
+            self.whole_frame_searches += 1
         elif self._hints and k % cfg.search_every:
             detections = detect_in_regions(frame, self._hints, cfg.border_px, cfg.detection_scale)
         if detections is None:  # a search of the whole frame (periodic, or a tracked marker not found)
             detections = detect_markers(frame, cfg.border_px, cfg.detection_scale, self._hints)
+            self.whole_frame_searches += 1
         self._hints = detections
         by_id = {d.marker_id: d for d in detections}
         plane: InverseDepthPlane | None = None
@@ -984,6 +1046,8 @@ class Perception:
         self._frames = 0
         self._hints = []
         self._plane = None
+        if self.searcher is not None:
+            self.searcher.clear()
 
     def _point(self, frame: Frame, by_id: dict[int, MarkerDetection], marker_id: int) -> PointResult:
         det = by_id.get(marker_id)

@@ -68,6 +68,7 @@ from vscbf_service.core import ControlCore, ControlStep
 from vscbf_service.errors import RobotConnectionError, VscbfError
 from vscbf_service.frame import Frame
 from vscbf_service.kinematics import UR3Kinematics
+from vscbf_service.marker_search import BackgroundMarkerSearch
 from vscbf_service.measurements import obstacle_measurements
 from vscbf_service.perception import Outcome, Perception, PerceptionResult
 from vscbf_service.run_dir import SUMMARY_FILE, write_run_metadata
@@ -162,7 +163,9 @@ class Service:
         self.kin = UR3Kinematics(cfg.robot.flange_frame)
         self.core = ControlCore(cfg, self.kin)
         target_id, place_id, obstacle_ids = marker_ids
-        self.perception = Perception(target_id, place_id, obstacle_ids)
+        self.marker_search = (BackgroundMarkerSearch() if cfg.service.marker_search == "background"
+                              else None)
+        self.perception = Perception(target_id, place_id, obstacle_ids, searcher=self.marker_search)
         self.obstacle_names = obstacle_names or {i: f"obstacle_{i}" for i in obstacle_ids}
         self.size_px = (cfg.camera.width_px, cfg.camera.height_px)
         self.task = TaskSequencer(cfg, self.kin, self.size_px)
@@ -299,6 +302,8 @@ class Service:
                    run_dir=str(self.run_dir))
         self.notifier.ready(f"running: {self.task.phase}")
         self._status()
+        if self.marker_search is not None:
+            self.marker_search.start()  # before _realtime: it must not inherit SCHED_FIFO
         self._realtime()
         switch_interval_s = sys.getswitchinterval()
         sys.setswitchinterval(self.cfg.service.gil_switch_interval_s)
@@ -362,6 +367,8 @@ class Service:
                 self._watchdog(now)
                 continue  # no command while the robot cannot take one; the frame is dropped
             self._cycle(frame, arrival_s, joints)
+            if self.marker_search is not None:  # its command is out: search it for new markers
+                self.marker_search.offer(frame, self.perception.tracked)
             self._watchdog(self.clock())
             if self.task.finished and self.once:
                 return self._final_status()
@@ -666,6 +673,10 @@ class Service:
             },
             "run_time_s": self.now_s(),
             "record_lines_dropped": self.writer.dropped,
+            # whole-frame marker searches: in the loop (tracking failed, or inline ones) and
+            # on the background worker (service.marker_search)
+            "loop_whole_frame_searches": self.perception.whole_frame_searches,
+            "background_searches": 0 if self.marker_search is None else self.marker_search.searches,
         }
 
     def abandon(self, reason: str) -> None:
@@ -674,6 +685,8 @@ class Service:
         self.exit_status = EXIT_ROBOT_LOST
         self.event("start_failed", reason, level="error")
         self.camera_thread.stop()
+        if self.marker_search is not None:
+            self.marker_search.close()
         if self.images is not None:
             self.images.close()
         self.writer.close()
@@ -688,6 +701,8 @@ class Service:
             with contextlib.suppress(RobotConnectionError, VscbfError):
                 self.robot.speed_stop(self.cfg.service.stop_decel_rad_s2)
         self.camera_thread.stop()
+        if self.marker_search is not None:
+            self.marker_search.close()
         if self.images is not None:
             self.images.close()
         if self.telemetry is not None:  # the final task state, for monitors (the loop has ended)
