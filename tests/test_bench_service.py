@@ -12,7 +12,8 @@ from pathlib import Path
 def test_bench_service_prints_latency_and_the_highest_rate_without_drops():
     vscbf = Path(sys.executable).parent / "vscbf"
     done = subprocess.run(
-        [str(vscbf), "bench", "service", "--seconds", "1.5", "--rates", "30", "60"],
+        [str(vscbf), "bench", "service", "--seconds", "1.5", "--latency-seconds", "2",
+         "--rates", "30", "60", "--compare-marker-search"],
         capture_output=True, text=True, timeout=300, env={**os.environ, "MUJOCO_GL": "egl"},
     )
     assert done.returncode == 0, done.stderr[-3000:]
@@ -23,9 +24,19 @@ def test_bench_service_prints_latency_and_the_highest_rate_without_drops():
     runs = {r["rate_hz"]: r for r in out["runs"]}
     assert set(runs) == {30.0, 60.0}
     for rate, r in runs.items():
-        assert r["cycles"] >= 0.8 * rate * 1.5 - 5  # the loop ran at the camera's rate
+        length_s = 2.0 if rate == 30.0 else 1.5
+        assert r["cycles"] >= 0.8 * rate * length_s - 5  # the loop ran at the camera's rate
         assert r["active_fraction"] > 0.0  # the real workload: the filter's constraint is active
         assert r["faults"] == {} or set(r["faults"]) <= {"frames_stale", "robot_stale"}
     sustained = [r for r, x in runs.items() if x["dropped"] == 0]
     assert out["max_rate_hz"] == (max(sustained) if sustained else 0.0)
     assert out["latency_p50_ms"] == runs[30.0]["latency_p50_ms"]
+    # the latency run is --latency-seconds long (less the 5 warm-up cycles)
+    assert out["latency_seconds"] == 2.0 and out["latency_samples"] == runs[30.0]["latency_samples"]
+    assert 0.8 * 30 * 2 - 10 <= out["latency_samples"] <= 30 * 2 + 5
+    # the same latency, measured again with the marker searches inline
+    assert out["marker_search"] == "background"
+    both = out["marker_search_comparison"]
+    assert set(both) == {"background", "inline"}
+    assert both["background"]["latency_p99_ms"] == out["latency_p99_ms"]
+    assert 0.8 * 30 * 2 - 10 <= both["inline"]["latency_samples"] <= 30 * 2 + 5

@@ -174,6 +174,7 @@ def _run_at(cfg: VscbfConfig, bank: list[tuple[Frame, tuple[float, ...]]], rate_
         "dropped": dropped_at_stop[0] if dropped_at_stop else service.slot.dropped,
         "latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else math.nan,
         "latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else math.nan,
+        "latency_samples": int(lat.size),
         "cycle_p50_ms": float(np.percentile(comp, 50)) if comp.size else math.nan,
         "cycle_p99_ms": float(np.percentile(comp, 99)) if comp.size else math.nan,
         "active_fraction": float(np.mean(active)) if active else 0.0,
@@ -184,9 +185,16 @@ def _run_at(cfg: VscbfConfig, bank: list[tuple[Frame, tuple[float, ...]]], rate_
 
 def bench_service(
     cfg: VscbfConfig | None = None, *, rate_hz: float = 30.0, seconds: float = 6.0,
-    rates_hz: tuple[float, ...] = DEFAULT_RATES_HZ,
+    rates_hz: tuple[float, ...] = DEFAULT_RATES_HZ, latency_seconds: float = 20.0,
+    compare_marker_search: bool = False,
 ) -> dict[str, Any]:
-    """Run the benchmark (see the module docstring); the JSON-ready result."""
+    """Run the benchmark (see the module docstring); the JSON-ready result.
+
+    The run at ``rate_hz`` lasts ``latency_seconds`` (20 s at 30 Hz: about 600 cycles,
+    so that p99 is not one cycle's time), the others of the sweep ``seconds`` each.
+    With ``compare_marker_search`` the latency is measured again, right after, with the
+    other ``service.marker_search`` (``marker_search_comparison``).
+    """
     cfg = cfg if cfg is not None else load_config(config_dir() / "sim.toml")
     t0 = time.perf_counter()
     bank = record_bank(cfg)
@@ -204,12 +212,19 @@ def bench_service(
 
     mock = launch_mock_robot(cfg, "kinematic", "paper", 30.0, quiet=True)
     runs = []
+    comparison: dict[str, dict[str, Any]] = {}
     try:
         with tempfile.TemporaryDirectory(prefix="vscbf-bench-") as tmp:
             for r in sorted({rate_hz, *rates_hz}):
-                runs.append(_run_at(cfg, bank, r, seconds, Path(tmp) / f"rate-{r:g}"))
+                length_s = latency_seconds if r == rate_hz else seconds
+                runs.append(_run_at(cfg, bank, r, length_s, Path(tmp) / f"rate-{r:g}"))
                 if r > rate_hz and runs[-1]["dropped"] > 0 and r >= 90.0:
                     break  # the first rate that drops ends the sweep
+            if compare_marker_search:
+                other = "inline" if cfg.service.marker_search == "background" else "background"
+                ocfg = dataclasses.replace(cfg, service=dataclasses.replace(cfg.service, marker_search=other))
+                comparison = {cfg.service.marker_search: next(x for x in runs if x["rate_hz"] == rate_hz),
+                              other: _run_at(ocfg, bank, rate_hz, latency_seconds, Path(tmp) / other)}
     finally:
         mock.terminate()
         try:
@@ -225,8 +240,15 @@ def bench_service(
         "max_rate_hz": max(sustained) if sustained else 0.0,
         "goal_latency_p99_ms": 5.0,
         "goal_max_rate_hz": 90.0,
+        "latency_samples": at["latency_samples"],
+        "latency_seconds": latency_seconds,
         "seconds_per_rate": seconds,
         "bank_frames": len(bank),
         "bank_record_s": record_s,
         "runs": runs,
+        "marker_search": cfg.service.marker_search,
+        **({"marker_search_comparison": {
+            mode: {k: x[k] for k in ("latency_p50_ms", "latency_p99_ms", "cycle_p50_ms", "cycle_p99_ms",
+                                     "latency_samples", "dropped")}
+            for mode, x in comparison.items()}} if comparison else {}),
     }

@@ -58,7 +58,9 @@ def _cmd_bench_service(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config) if args.config else None
     rates = tuple(args.rates) if args.rates else DEFAULT_RATES_HZ
-    print(_dump(bench_service(cfg, rate_hz=args.rate, seconds=args.seconds, rates_hz=rates)))
+    print(_dump(bench_service(cfg, rate_hz=args.rate, seconds=args.seconds, rates_hz=rates,
+                              latency_seconds=args.latency_seconds,
+                              compare_marker_search=args.compare_marker_search)))
     return 0
 
 
@@ -115,7 +117,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     svc.add_argument("--config", help="configuration file (default config/sim.toml)")
     svc.add_argument("--rate", type=float, default=30.0, help="camera rate of the latency figures [Hz]")
-    svc.add_argument("--seconds", type=float, default=6.0, help="run time per rate [s]")
+    svc.add_argument("--seconds", type=float, default=6.0, help="run time per rate of the sweep [s]")
+    svc.add_argument("--latency-seconds", type=float, default=20.0,
+                     help="run time at --rate, where the latency is measured [s]")
+    svc.add_argument("--compare-marker-search", action="store_true",
+                     help="measure the latency again with the other service.marker_search")
     svc.add_argument("--rates", type=float, nargs="+", default=None,
                      help="camera rates to try for max_rate_hz [Hz] (default 30 60 90 120 150 200 250)")
     svc.set_defaults(func=_cmd_bench_service)
