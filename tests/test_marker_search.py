@@ -71,6 +71,23 @@ def test_a_marker_that_enters_is_found_by_the_background_search_without_a_whole_
         assert searcher.searches >= 1 and searcher.error == ""
 
 
+def test_with_nothing_tracked_the_loop_does_not_search_and_a_marker_that_comes_is_found_in_the_background(
+    monkeypatch,
+):
+    calls = _loop_searches(monkeypatch)
+    cfg = PerceptionConfig(full_detection_every=0, search_every=3)
+    with BackgroundMarkerSearch(cfg) as searcher:
+        perception = Perception(0, 1, (2,), cfg, searcher=searcher)
+        for _ in range(4):  # nothing in view (near the object, say)
+            assert _step(perception, searcher, synthetic({})).target.outcome is Outcome.LOST
+        assert len(calls) == 1  # the first frame only
+        results = [_step(perception, searcher, synthetic({0: (100 + k, 100)})) for k in range(4)]
+        outcomes = [r.target.outcome for r in results]
+        # frame 4 is not due (k % 3), frame 6 is: its search reaches frame 7
+        assert outcomes == [Outcome.LOST, Outcome.LOST, Outcome.LOST, Outcome.OK], outcomes
+        assert len(calls) == 1
+
+
 def test_a_marker_that_jumps_or_leaves_is_still_handled_in_the_same_frame(monkeypatch):
     calls = _loop_searches(monkeypatch)
     cfg = PerceptionConfig(full_detection_every=0, search_every=100)

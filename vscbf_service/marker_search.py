@@ -18,11 +18,13 @@ What stays on the control path, so that nothing is reported later than inline:
 - a tracked marker not found in its region (it moved far, left the view, is occluded)
   still makes that frame search the whole frame at once, and a marker gone from it is
   LOST in that frame;
-- with nothing tracked (the first frame, everything lost) the frame is searched whole.
+- the first frame (after :meth:`Perception.reset`) is searched whole.
 
-A marker that enters the view is found one frame later than inline at most (the search
-of frame k reaches frame k + 1, or k + 2 while the worker is busy), and within
-``search_every + 2`` frames of appearing. OpenCV releases the GIL while it detects, so
+A marker that enters the view, with others tracked or none, is found by the worker:
+one frame later than inline at most (the search of frame k reaches frame k + 1, or
+k + 2 while the worker is busy), within ``search_every + 2`` frames of appearing.
+(Inline, with nothing tracked, every frame is searched whole: scripted moves that see
+no marker, near the object, cost a whole-frame search a frame.) OpenCV releases the GIL while it detects, so
 the search runs on another core while the loop waits for the next frame.
 """
 

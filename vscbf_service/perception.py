@@ -956,9 +956,11 @@ class Perception:
     With a ``searcher`` (:class:`marker_search.BackgroundMarkerSearch`) the periodic
     whole-frame searches leave the frame's perception: every frame is tracked in its
     regions of interest, the markers a finished background search found that are not
-    tracked join them, and only a tracked marker not found in its region (or nothing
-    tracked) makes the frame search the whole frame. The caller offers each frame to the
-    searcher once its command is sent (:attr:`tracked` are the markers to pass).
+    tracked join them, and only a tracked marker not found in its region (or the first
+    frame) makes the frame search the whole frame: with nothing tracked, markers that
+    come into view are found by the searcher, as any marker entering the view is. The
+    caller offers each frame to the searcher once its command is sent (:attr:`tracked`
+    are the markers to pass).
     """
 
     def __init__(
@@ -1005,6 +1007,8 @@ class Perception:
                 self._hints = _with_new_markers(self._hints, found.detections)
             if self._hints:
                 detections = detect_in_regions(frame, self._hints, cfg.border_px, cfg.detection_scale)
+            elif k > 0:  # nothing tracked: markers entering the view are the searcher's to find
+                detections = []
         elif fresh:
             detections = detect_markers(frame, cfg.border_px, 1.0)
             self.whole_frame_searches += 1
