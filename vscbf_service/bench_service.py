@@ -32,7 +32,7 @@ import subprocess
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -221,7 +221,8 @@ def bench_service(
                 if r > rate_hz and runs[-1]["dropped"] > 0 and r >= 90.0:
                     break  # the first rate that drops ends the sweep
             if compare_marker_search:
-                other = "inline" if cfg.service.marker_search == "background" else "background"
+                other: Literal["background", "inline"] = (
+                    "inline" if cfg.service.marker_search == "background" else "background")
                 ocfg = dataclasses.replace(cfg, service=dataclasses.replace(cfg.service, marker_search=other))
                 comparison = {cfg.service.marker_search: next(x for x in runs if x["rate_hz"] == rate_hz),
                               other: _run_at(ocfg, bank, rate_hz, latency_seconds, Path(tmp) / other)}
