@@ -70,7 +70,7 @@ from vscbf_service.frame import Frame
 from vscbf_service.kinematics import UR3Kinematics
 from vscbf_service.marker_search import BackgroundMarkerSearch
 from vscbf_service.measurements import obstacle_measurements
-from vscbf_service.perception import Outcome, Perception, PerceptionResult
+from vscbf_service.perception import Outcome, Perception, PerceptionConfig, PerceptionResult
 from vscbf_service.run_dir import SUMMARY_FILE, write_run_metadata
 from vscbf_service.run_record import RECORD_FILE, BackgroundWriter
 from vscbf_service.sdnotify import SystemdNotifier
@@ -163,9 +163,11 @@ class Service:
         self.kin = UR3Kinematics(cfg.robot.flange_frame)
         self.core = ControlCore(cfg, self.kin)
         target_id, place_id, obstacle_ids = marker_ids
-        self.marker_search = (BackgroundMarkerSearch() if cfg.service.marker_search == "background"
-                              else None)
-        self.perception = Perception(target_id, place_id, obstacle_ids, searcher=self.marker_search)
+        perception_cfg = PerceptionConfig()
+        self.marker_search = (BackgroundMarkerSearch(perception_cfg)
+                              if cfg.service.marker_search == "background" else None)
+        self.perception = Perception(target_id, place_id, obstacle_ids, perception_cfg,
+                                     searcher=self.marker_search)
         self.obstacle_names = obstacle_names or {i: f"obstacle_{i}" for i in obstacle_ids}
         self.size_px = (cfg.camera.width_px, cfg.camera.height_px)
         self.task = TaskSequencer(cfg, self.kin, self.size_px)
