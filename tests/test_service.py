@@ -8,6 +8,7 @@ recovers or exits as its module docstring documents.
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import math
@@ -292,6 +293,45 @@ def test_the_loop_thread_asks_for_real_time_priority_and_reports_the_outcome(tmp
             assert "refused" in rt[0] and seen[0] != os.SCHED_FIFO
     finally:
         h.close()
+
+
+def test_the_loop_thread_is_pinned_to_its_cpus_and_the_start_up_objects_are_frozen(tmp_path):
+    cpu = min(os.sched_getaffinity(0))
+    h = Harness(tmp_path, loop_cpus=(cpu,))
+    h.telemetry = RecordingTelemetry()
+    h.service.telemetry = h.telemetry  # type: ignore[assignment]
+    before = os.sched_getaffinity(0)
+    seen: list[tuple[set[int], int]] = []
+    cycle = h.service._cycle
+
+    def spy(*args: Any) -> None:
+        if not seen:
+            seen.append((os.sched_getaffinity(0), gc.get_freeze_count()))
+        cycle(*args)
+
+    h.service._cycle = spy  # type: ignore[method-assign]
+    try:
+        h.start()
+        h.wait_for(lambda: bool(seen), 30, "a cycle")
+        affinity, frozen = seen[0]
+        assert affinity == {cpu}  # the loop's thread
+        assert os.sched_getaffinity(0) == before  # not this (the test's) thread
+        assert frozen > 1000  # modules, models and config in the permanent generation
+        said = [m for k, m, _ in h.telemetry.events if k == "realtime"]
+        assert said == [f"control loop pinned to CPUs [{cpu}]"]
+    finally:
+        h.close()
+    assert gc.get_freeze_count() == 0  # unfrozen when the run ended
+
+
+def test_a_cpu_list_that_is_not_a_set_of_cpu_numbers_is_refused():
+    from vscbf_service.config import config_from_mapping
+    from vscbf_service.errors import ConfigError
+
+    for cpus in ([1, 1], [-1]):
+        with pytest.raises(ConfigError, match=r"service\.loop_cpus"):
+            config_from_mapping({"service": {"loop_cpus": cpus}})
+    assert config_from_mapping({"service": {"loop_cpus": [0, 2]}}).service.loop_cpus == (0, 2)
 
 
 # ----------------------------------------------------------------------------- the process

@@ -442,6 +442,9 @@ class ServiceConfig:
     realtime_priority: int = 0
     #: lock the process's memory (mlockall) so that page faults cannot stall the loop
     lock_memory: bool = False
+    #: the CPUs the control loop's thread may run on (e.g. an isolated core, [3]); empty:
+    #: any. Only that thread is pinned: the camera, RTDE and telemetry threads stay free
+    loop_cpus: IntList = ()
     #: stderr log lines: one JSON object per line (journald) or plain text
     log_format: Literal["json", "text"] = "json"
     log_level: Literal["debug", "info", "warning", "error"] = "info"
@@ -461,6 +464,9 @@ class ServiceConfig:
         if not 1e-5 <= self.gil_switch_interval_s <= 0.1:
             raise ctx.error(f"{key}.gil_switch_interval_s",
                             f"must be in [1e-5, 0.1] s, got {self.gil_switch_interval_s}")
+        if len(set(self.loop_cpus)) != len(self.loop_cpus) or any(c < 0 for c in self.loop_cpus):
+            raise ctx.error(f"{key}.loop_cpus",
+                            f"must be distinct CPU numbers >= 0, got {list(self.loop_cpus)}")
         if not 0 <= self.realtime_priority <= 99:
             raise ctx.error(f"{key}.realtime_priority", f"must be in 0..99, got {self.realtime_priority}")
         if self.health_poll_s > 0.05:

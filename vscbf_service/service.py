@@ -46,6 +46,7 @@ bad configuration         refused before anything moves; status 2
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import math
 import os
@@ -318,12 +319,28 @@ class Service:
             raise
         finally:
             sys.setswitchinterval(switch_interval_s)
+            gc.unfreeze()
             self._shutdown()
         return status
 
     def _realtime(self) -> None:
-        """Real-time priority for this (the loop's) thread and locked memory, as configured."""
+        """Real-time priority and CPUs for this (the loop's) thread, locked memory, as configured.
+
+        Also ``gc.freeze()``: the objects of the start-up (modules, models, the config) move
+        to a permanent generation, so that the collector's full passes during the run
+        skip them.
+        """
         svc = self.cfg.service
+        gc.collect()
+        gc.freeze()
+        if svc.loop_cpus:
+            try:  # pid 0: the calling thread only
+                os.sched_setaffinity(0, set(svc.loop_cpus))
+            except (OSError, ValueError) as error:
+                self.event("realtime", f"CPU affinity {list(svc.loop_cpus)} refused: {error}",
+                           level="warning")
+            else:
+                self.event("realtime", f"control loop pinned to CPUs {sorted(svc.loop_cpus)}")
         if svc.lock_memory:
             import ctypes
             import ctypes.util
