@@ -131,7 +131,15 @@ class StopLog:
         return next(((t, k) for t, k in self.times if t >= t_s), None)
 
 
+#: the loop's SCHED_FIFO priority in the harness, as on the robot PC (config/ur3-d435i.toml
+#: has 80): the fault tests judge "stop sent within one robot period of detection" on a
+#: loop that other processes cannot preempt. Where the process may not (no CAP_SYS_NICE,
+#: no RLIMIT_RTPRIO) the service says so in an event and runs at normal priority.
+HARNESS_REALTIME_PRIORITY = 10
+
+
 def harness_config(mock: Any, tmp: Path, **service: Any) -> VscbfConfig:
+    service.setdefault("realtime_priority", HARNESS_REALTIME_PRIORITY)
     cfg = load_config(config_dir() / "sim.toml")
     return dataclasses.replace(
         cfg,

@@ -79,10 +79,18 @@ def moving(h: Harness) -> bool:
 
 
 def fault_event(h: Harness, kind: str, after_s: float = -math.inf) -> dict[str, Any]:
-    """The first published fault event of ``kind`` detected after host time ``after_s``."""
+    """The first published fault event of ``kind`` detected after host time ``after_s``.
+
+    The service sets its fault, then publishes the event: waited for (at most 1 s).
+    """
     t0 = h.service._t0
-    published = [kw for k, _m, kw in h.telemetry.events if k == "fault" and kw["data"].get("fault") == kind
-                 and t0 + kw["data"]["detected_s"] >= after_s]
+    deadline = time.monotonic() + 1.0
+    while True:
+        published = [kw for k, _m, kw in list(h.telemetry.events) if k == "fault"
+                     and kw["data"].get("fault") == kind and t0 + kw["data"]["detected_s"] >= after_s]
+        if published or time.monotonic() > deadline:
+            break
+        time.sleep(0.002)
     assert published, f"no published fault event {kind}: {[e[:2] for e in h.telemetry.events]}"
     return published[0]["data"]
 
@@ -317,7 +325,7 @@ def test_the_loop_thread_is_pinned_to_its_cpus_and_the_start_up_objects_are_froz
         assert affinity == {cpu}  # the loop's thread
         assert os.sched_getaffinity(0) == before  # not this (the test's) thread
         assert frozen > 1000  # modules, models and config in the permanent generation
-        said = [m for k, m, _ in h.telemetry.events if k == "realtime"]
+        said = [m for k, m, _ in h.telemetry.events if k == "realtime" and "CPU" in m]
         assert said == [f"control loop pinned to CPUs [{cpu}]"]
     finally:
         h.close()

@@ -573,6 +573,9 @@ class Service:
         elif plan.needs_target and plan.target is None:
             outcome = self.task.features.point(result).outcome.value
             reason, fault_kind = f"{plan.phase}: target not measured ({outcome})", "target_lost"
+        stopped_first = bool(reason)
+        if stopped_first:  # the stop goes out now; the step below is only for the record
+            self._enter_fault(fault_kind, reason, self.clock())
         # the joint speeds that moved the camera are the measured ones (speedj ramps at a
         # finite acceleration; a stop or a protective halt changes them), not the last command
         self.core.command_applied(np.asarray(state.qd_rad_s, dtype=float))
@@ -590,7 +593,8 @@ class Service:
                 reason, fault_kind = f"{type(error).__name__}: {error}", "measurement_refused"
         u = np.zeros(6)
         if reason:
-            self._enter_fault(fault_kind, reason, self.clock())
+            if not stopped_first:
+                self._enter_fault(fault_kind, reason, self.clock())
         else:
             u = np.asarray(step.u, dtype=float)
             try:
