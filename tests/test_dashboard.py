@@ -498,7 +498,9 @@ def test_command_reaches_the_service_through_its_access_control():
 
 def test_a_dashboard_with_another_zid_is_refused_and_the_acl_would_drop_it_anyway():
     with LiveRobot("ur3", commands=True) as robot, dashboard(robot.endpoint, zid="abc123") as dash:
-        assert wait_for(lambda: "ur3" in dash.fleet.names() and dash.fleet.needs_config("ur3") is False)
+        # both replies in: the config (its allowed peers) and the status (commands enabled)
+        assert wait_for(lambda: "ur3" in dash.fleet.names() and dash.fleet.needs_config("ur3") is False
+                        and "no status reply" not in dash.fleet.commands("ur3", dash.link.zid).reason)
         reason = dash.fleet.commands("ur3", dash.link.zid).reason
         assert "abc123 is not in the service's telemetry.allowed_command_peers (d45b0a1d)" in reason
         assert http(dash.url + "api/command", {"robot": "ur3", "command": "stop"})[0] == 409

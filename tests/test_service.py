@@ -8,7 +8,6 @@ recovers or exits as its module docstring documents.
 
 from __future__ import annotations
 
-import gc
 import json
 import logging
 import math
@@ -303,33 +302,30 @@ def test_the_loop_thread_asks_for_real_time_priority_and_reports_the_outcome(tmp
         h.close()
 
 
-def test_the_loop_thread_is_pinned_to_its_cpus_and_the_start_up_objects_are_frozen(tmp_path):
+def test_the_loop_thread_is_pinned_to_its_cpus(tmp_path):
     cpu = min(os.sched_getaffinity(0))
     h = Harness(tmp_path, loop_cpus=(cpu,))
     h.telemetry = RecordingTelemetry()
     h.service.telemetry = h.telemetry  # type: ignore[assignment]
     before = os.sched_getaffinity(0)
-    seen: list[tuple[set[int], int]] = []
+    seen: list[set[int]] = []
     cycle = h.service._cycle
 
     def spy(*args: Any) -> None:
         if not seen:
-            seen.append((os.sched_getaffinity(0), gc.get_freeze_count()))
+            seen.append(os.sched_getaffinity(0))
         cycle(*args)
 
     h.service._cycle = spy  # type: ignore[method-assign]
     try:
         h.start()
         h.wait_for(lambda: bool(seen), 30, "a cycle")
-        affinity, frozen = seen[0]
-        assert affinity == {cpu}  # the loop's thread
+        assert seen[0] == {cpu}  # the loop's thread
         assert os.sched_getaffinity(0) == before  # not this (the test's) thread
-        assert frozen > 1000  # modules, models and config in the permanent generation
         said = [m for k, m, _ in h.telemetry.events if k == "realtime" and "CPU" in m]
         assert said == [f"control loop pinned to CPUs [{cpu}]"]
     finally:
         h.close()
-    assert gc.get_freeze_count() == 0  # unfrozen when the run ended
 
 
 def test_a_cpu_list_that_is_not_a_set_of_cpu_numbers_is_refused():

@@ -46,7 +46,6 @@ bad configuration         refused before anything moves; status 2
 from __future__ import annotations
 
 import contextlib
-import gc
 import logging
 import math
 import os
@@ -319,20 +318,12 @@ class Service:
             raise
         finally:
             sys.setswitchinterval(switch_interval_s)
-            gc.unfreeze()
             self._shutdown()
         return status
 
     def _realtime(self) -> None:
-        """Real-time priority and CPUs for this (the loop's) thread, locked memory, as configured.
-
-        Also ``gc.freeze()``: the objects of the start-up (modules, models, the config) move
-        to a permanent generation, so that the collector's full passes during the run
-        skip them.
-        """
+        """Real-time priority and CPUs for this (the loop's) thread, locked memory, as configured."""
         svc = self.cfg.service
-        gc.collect()
-        gc.freeze()
         if svc.loop_cpus:
             try:  # pid 0: the calling thread only
                 os.sched_setaffinity(0, set(svc.loop_cpus))
