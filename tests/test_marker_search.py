@@ -205,6 +205,27 @@ def test_reset_forgets_a_finished_search():
         assert searcher.take() is None
 
 
+def test_a_search_under_way_when_cleared_is_not_delivered(monkeypatch):
+    gate = threading.Event()
+    real = marker_search_module.detect_markers
+
+    def slow(*args, **kwargs):
+        gate.wait(5.0)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(marker_search_module, "detect_markers", slow)
+    cfg = PerceptionConfig(full_detection_every=0, search_every=1)
+    with BackgroundMarkerSearch(cfg) as searcher:
+        searcher.offer(synthetic({0: (100, 100)}), ())
+        deadline = time.monotonic() + 5.0
+        while searcher._job is not None and time.monotonic() < deadline:  # under way
+            time.sleep(0.001)
+        searcher.clear()  # an unrelated frame sequence follows
+        gate.set()
+        assert searcher.idle(5.0)
+        assert searcher.take() is None and searcher.searches == 0
+
+
 def test_close_stops_the_worker_and_later_offers_are_refused():
     searcher = BackgroundMarkerSearch().start()
     searcher.close()

@@ -67,6 +67,7 @@ class BackgroundMarkerSearch:
         self._offered = 0
         self._closed = False
         self._busy = False
+        self._generation = 0  # bumped by clear(): a search under way then finds for nobody
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         #: searches finished, due frames superseded before the worker took them, and
         #: results replaced before :meth:`take` took them
@@ -137,6 +138,7 @@ class BackgroundMarkerSearch:
             self._job = None
             self._result = None
             self._offered = 0
+            self._generation += 1
 
     def idle(self, timeout_s: float) -> bool:
         """Wait until no search is waiting or under way (tests); True if so within ``timeout_s``."""
@@ -155,6 +157,7 @@ class BackgroundMarkerSearch:
                 assert self._job is not None
                 (frame, tracked, scale), self._job = self._job, None
                 self._busy = True
+                generation = self._generation
             try:
                 found = detect_markers(frame, cfg.border_px, scale, tracked)
             except Exception as error:  # reported; the loop's own searches go on
@@ -163,7 +166,7 @@ class BackgroundMarkerSearch:
                 found = None
             with self._cv:
                 self._busy = False
-                if found is not None:
+                if found is not None and generation == self._generation:
                     if self._result is not None:
                         self.unused += 1
                     self._result = SearchResult(frame.frame_number, scale, tuple(found))
