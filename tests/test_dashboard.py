@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
 import threading
 import time
 import urllib.error
@@ -22,6 +20,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from browser import launch_browser, screenshot_saver
 from service_process import free_port, wait_for
 
 from vscbf_service.core import ControlStep
@@ -56,7 +55,6 @@ from vscbf_service.telemetry import (
 )
 
 ROOT = Path(__file__).resolve().parent.parent
-CHROMIUM = Path("/usr/bin/chromium")
 WAIT_S = 10.0
 DASHBOARD_ZID = "d45b0a1d"
 
@@ -565,46 +563,14 @@ def test_vscbf_dashboard_command_serves_until_sigterm():
 # --------------------------------------------------------------------------- the browser
 
 
-def _artifact_dirs(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
-    dirs = [tmp_path_factory.mktemp("dashboard-screenshots")]
-    if os.environ.get("VSCBF_ARTIFACTS"):
-        dirs.append(ROOT / "tests" / "artifacts")
-        dirs[-1].mkdir(parents=True, exist_ok=True)
-    return dirs
-
-
 @pytest.fixture(scope="module")
 def browser():
-    if not CHROMIUM.exists():
-        pytest.skip("/usr/bin/chromium is absent (Debian's chromium: bash deploy/setup.sh --dev)")
-    sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
-    with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True,
-                              args=["--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"])
-        try:
-            yield b
-        finally:
-            b.close()
+    yield from launch_browser()
 
 
 @pytest.fixture(scope="module")
-def shot_dirs(tmp_path_factory):
-    return _artifact_dirs(tmp_path_factory)
-
-
-@pytest.fixture
-def shots(shot_dirs):
-    dirs = shot_dirs
-
-    def save(page: Any, name: str) -> Path:
-        path = dirs[0] / f"dashboard-{name}.png"
-        page.screenshot(path=str(path), full_page=True)
-        for extra in dirs[1:]:
-            shutil.copy(path, extra / path.name)
-        assert path.stat().st_size > 10_000
-        return path
-
-    return save
+def shots(tmp_path_factory):
+    return screenshot_saver(tmp_path_factory, "dashboard")
 
 
 @pytest.fixture

@@ -25,7 +25,6 @@ import json
 import os
 import secrets
 import select
-import shutil
 import signal
 import socket
 import subprocess
@@ -38,12 +37,12 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from browser import CHROMIUM, launch_browser, screenshot_saver
 from service_process import ROOT, VSCBF, ServiceProcess, SimConfig, listening, unique_name, wait_for
 
 from drivers.rtde import protocol
 from drivers.rtde.protocol import PacketReader, PacketType, Recipe
 
-CHROMIUM = Path("/usr/bin/chromium")
 #: a Zenoh ID: lowercase hex without a leading zero
 DASHBOARD_ZID = f"{secrets.randbits(60) | (1 << 59):x}"
 #: joint speeds [rad/s]: above MOVING the arm moves, below AT_REST it stands
@@ -236,32 +235,12 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
 
 @pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
-    sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
-    with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True,
-                              args=["--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"])
-        try:
-            yield b
-        finally:
-            b.close()
+    yield from launch_browser()
 
 
 @pytest.fixture(scope="module")
 def shots(tmp_path_factory: pytest.TempPathFactory) -> Any:
-    dirs = [tmp_path_factory.mktemp("dashboard-service-screenshots")]
-    if os.environ.get("VSCBF_ARTIFACTS"):
-        dirs.append(ROOT / "tests" / "artifacts")
-        dirs[-1].mkdir(parents=True, exist_ok=True)
-
-    def save(page: Any, name: str) -> Path:
-        path = dirs[0] / f"dashboard-service-{name}.png"
-        page.screenshot(path=str(path), full_page=True)
-        for extra in dirs[1:]:
-            shutil.copy(path, extra / path.name)
-        assert path.stat().st_size > 10_000
-        return path
-
-    return save
+    return screenshot_saver(tmp_path_factory, "dashboard-service")
 
 
 @pytest.fixture
