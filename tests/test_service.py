@@ -275,57 +275,45 @@ def test_pause_and_resume_commands_hold_the_arm_and_stop_always_wins(harness):
     assert h.service.task.phase == "stopped" and h.service.task.failure == "stopped by command"
 
 
-def test_the_loop_thread_asks_for_real_time_priority_and_reports_the_outcome(tmp_path):
-    h = Harness(tmp_path, realtime_priority=5)
+def _in_the_loop(tmp_path: Path, probe: Any, **service: Any) -> tuple[Any, list[str]]:
+    """``probe()`` called on the loop's thread in its first cycle; with the realtime events."""
+    h = Harness(tmp_path, **service)
     h.telemetry = RecordingTelemetry()
     h.service.telemetry = h.telemetry  # type: ignore[assignment]
-    seen: list[int] = []
+    seen: list[Any] = []
     cycle = h.service._cycle
 
     def spy(*args: Any) -> None:
         if not seen:
-            seen.append(os.sched_getscheduler(0))
+            seen.append(probe())
         cycle(*args)
 
     h.service._cycle = spy  # type: ignore[method-assign]
     try:
         h.start()
         h.wait_for(lambda: bool(seen), 30, "a cycle")
-        rt = [m for k, m, _ in h.telemetry.events if k == "realtime"]
-        assert len(rt) == 1
-        if rt[0].startswith("control loop at SCHED_FIFO priority 5"):
-            assert seen[0] == os.SCHED_FIFO  # the loop's thread
-            assert os.sched_getscheduler(0) != os.SCHED_FIFO  # not this (the test's) thread
-        else:  # no CAP_SYS_NICE / RLIMIT_RTPRIO here: refused, and said so
-            assert "refused" in rt[0] and seen[0] != os.SCHED_FIFO
+        return seen[0], [m for k, m, _ in h.telemetry.events if k == "realtime"]
     finally:
         h.close()
+
+
+def test_the_loop_thread_asks_for_real_time_priority_and_reports_the_outcome(tmp_path):
+    policy, rt = _in_the_loop(tmp_path, lambda: os.sched_getscheduler(0), realtime_priority=5)
+    assert len(rt) == 1
+    if rt[0].startswith("control loop at SCHED_FIFO priority 5"):
+        assert policy == os.SCHED_FIFO  # the loop's thread
+        assert os.sched_getscheduler(0) != os.SCHED_FIFO  # not this (the test's) thread
+    else:  # no CAP_SYS_NICE / RLIMIT_RTPRIO here: refused, and said so
+        assert "refused" in rt[0] and policy != os.SCHED_FIFO
 
 
 def test_the_loop_thread_is_pinned_to_its_cpus(tmp_path):
     cpu = min(os.sched_getaffinity(0))
-    h = Harness(tmp_path, loop_cpus=(cpu,))
-    h.telemetry = RecordingTelemetry()
-    h.service.telemetry = h.telemetry  # type: ignore[assignment]
     before = os.sched_getaffinity(0)
-    seen: list[set[int]] = []
-    cycle = h.service._cycle
-
-    def spy(*args: Any) -> None:
-        if not seen:
-            seen.append(os.sched_getaffinity(0))
-        cycle(*args)
-
-    h.service._cycle = spy  # type: ignore[method-assign]
-    try:
-        h.start()
-        h.wait_for(lambda: bool(seen), 30, "a cycle")
-        assert seen[0] == {cpu}  # the loop's thread
-        assert os.sched_getaffinity(0) == before  # not this (the test's) thread
-        said = [m for k, m, _ in h.telemetry.events if k == "realtime" and "CPU" in m]
-        assert said == [f"control loop pinned to CPUs [{cpu}]"]
-    finally:
-        h.close()
+    affinity, rt = _in_the_loop(tmp_path, lambda: os.sched_getaffinity(0), loop_cpus=(cpu,))
+    assert affinity == {cpu}  # the loop's thread
+    assert os.sched_getaffinity(0) == before  # not this (the test's) thread
+    assert [m for m in rt if "CPU" in m] == [f"control loop pinned to CPUs [{cpu}]"]
 
 
 def test_a_cpu_list_that_is_not_a_set_of_cpu_numbers_is_refused():
