@@ -49,3 +49,23 @@ def screenshot_saver(tmp_path_factory: pytest.TempPathFactory, prefix: str) -> C
         return path
 
     return save
+
+
+def page_without_errors(browser: Any, url: str | None = None) -> Iterator[Any]:
+    """Yield a new page (1400x1000; at ``url`` if given); afterwards, assert it raised no script error."""
+    context = browser.new_context(viewport={"width": 1400, "height": 1000})
+    pg = context.new_page()
+    errors: list[str] = []
+    pg.on("pageerror", lambda e: errors.append(str(e)))
+    try:
+        if url is not None:
+            pg.goto(url)
+        yield pg
+    finally:
+        context.close()
+    assert errors == [], errors
+
+
+def text_of(page: Any, element_id: str) -> str:
+    """The text content of the element with ``element_id``."""
+    return str(page.evaluate(f"document.getElementById('{element_id}').textContent"))

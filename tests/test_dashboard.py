@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from browser import launch_browser, screenshot_saver
+from browser import launch_browser, page_without_errors, screenshot_saver, text_of
 from service_process import free_port, wait_for
 
 from vscbf_service.core import ControlStep
@@ -575,19 +575,7 @@ def shots(tmp_path_factory):
 
 @pytest.fixture
 def page(browser):
-    context = browser.new_context(viewport={"width": 1400, "height": 1000})
-    pg = context.new_page()
-    errors: list[str] = []
-    pg.on("pageerror", lambda e: errors.append(str(e)))
-    try:
-        yield pg
-    finally:
-        context.close()
-    assert errors == [], errors
-
-
-def _text(page: Any, element_id: str) -> str:
-    return str(page.evaluate(f"document.getElementById('{element_id}').textContent"))
+    yield from page_without_errors(browser)
 
 
 def test_page_loads_and_its_plots_advance_with_live_data(browser, page, shots):
@@ -612,9 +600,9 @@ def test_page_loads_and_its_plots_advance_with_live_data(browser, page, shots):
         # the <img> shows once its source is set; its size is known once a JPEG is decoded, and
         # is 0 again while the next one loads: wait for a decoded one of the published width
         page.wait_for_function("document.getElementById('thumb').naturalWidth === 320", timeout=5000)
-        assert _text(page, "task-state") == "servo"
-        assert _text(page, "v-solver") == "solved"
-        assert "read-only" in _text(page, "cmd-readonly")
+        assert text_of(page, "task-state") == "servo"
+        assert text_of(page, "v-solver") == "solved"
+        assert "read-only" in text_of(page, "cmd-readonly")
         assert page.evaluate("document.getElementById('cmd-buttons').hidden") is True
         shots(page, "live")
         print(f"page update rate {rate:.1f} Hz; robot published {robot.published} states")
@@ -635,7 +623,7 @@ def test_a_robot_that_falls_silent_shows_stale_within_one_second(browser, page, 
                                    timeout=5000)
             elapsed = time.monotonic() - t0
             assert elapsed < 1.0, f"stale shown after {elapsed:.2f} s"
-            assert _text(page, "alive-badge") == "online"  # silent, not gone: the token is still there
+            assert text_of(page, "alive-badge") == "online"  # silent, not gone: the token is still there
             shots(page, "stale")
             print(f"stale shown {elapsed:.2f} s after the robot fell silent")
             robot.silent.clear()

@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from browser import CHROMIUM, launch_browser, screenshot_saver
+from browser import CHROMIUM, launch_browser, page_without_errors, screenshot_saver, text_of
 from service_process import ROOT, VSCBF, ServiceProcess, SimConfig, listening, unique_name, wait_for
 
 from drivers.rtde import protocol
@@ -245,20 +245,7 @@ def shots(tmp_path_factory: pytest.TempPathFactory) -> Any:
 
 @pytest.fixture
 def page(browser: Any, stack: Stack) -> Iterator[Any]:
-    context = browser.new_context(viewport={"width": 1400, "height": 1000})
-    pg = context.new_page()
-    errors: list[str] = []
-    pg.on("pageerror", lambda e: errors.append(str(e)))
-    try:
-        pg.goto(f"{stack.dashboard.url}#robot={stack.robot}")
-        yield pg
-    finally:
-        context.close()
-    assert errors == [], errors
-
-
-def _text(page: Any, element_id: str) -> str:
-    return str(page.evaluate(f"document.getElementById('{element_id}').textContent"))
+    yield from page_without_errors(browser, f"{stack.dashboard.url}#robot={stack.robot}")
 
 
 def _badge_is(value: str) -> str:
@@ -286,7 +273,7 @@ def test_the_page_loads_and_its_plots_advance_with_the_services_live_data(stack,
     points2, t2, frames2 = (_plot(page, "plot-h", k) for k in ("points", "lastT", "frames"))
     wall = time.monotonic() - wall1
     ui_rate = float(page.evaluate("window.vscbf.stats.rateHz"))
-    state_rate = _text(page, "rate")
+    state_rate = text_of(page, "rate")
     # the time axis follows the service's clock, and the history grows
     assert t2 - t1 > 0.6 * wall, (t1, t2, wall)
     assert points2 > points1, (points1, points2)
@@ -296,13 +283,13 @@ def test_the_page_loads_and_its_plots_advance_with_the_services_live_data(stack,
         assert _plot(page, plot, "points") > 10, plot
     assert _plot(page, "plot-dy", "frames") > 10  # its points come with the servo phases
     assert page.evaluate("window.vscbf.state.latest.schema") == "vscbf.state/1"
-    assert _text(page, "alive-badge") == "online"
-    assert _text(page, "task-state") not in ("–", "")
+    assert text_of(page, "alive-badge") == "online"
+    assert text_of(page, "task-state") not in ("–", "")
     # the service admits this dashboard's Zenoh ID: the buttons are shown
     page.wait_for_selector("#btn-stop", state="visible", timeout=10_000)
     shots(page, "live")
     print(f"page {ui_rate:.1f} Hz, {(frames2 - frames1) / wall:.1f} redraws/s; state rate {state_rate}; "
-          f"{points2 - points1:.0f} new h samples in {wall:.2f} s; task {_text(page, 'task-state')}")
+          f"{points2 - points1:.0f} new h samples in {wall:.2f} s; task {text_of(page, 'task-state')}")
 
 
 def test_the_camera_thumbnail_keeps_coming_while_an_obstacle_is_in_view(stack, page):
@@ -336,13 +323,13 @@ def test_a_service_that_falls_silent_shows_stale_within_one_second(stack, page, 
         asked_s = time.monotonic()
         last_state_s = asked_s - float(robot["age_s"])  # the dashboard's clock is this host's monotonic one
         assert robot["stale"] is True
-        shown_age = _text(page, "age")
+        shown_age = text_of(page, "age")
         after_silence, after_last = seen_s - silent_s, seen_s - last_state_s
         assert after_silence < 1.0, f"stale shown {after_silence:.2f} s after SIGSTOP"
         assert after_last < 1.0, f"stale shown {after_last:.2f} s after the last state"
-        assert _text(page, "alive-badge") == "online"  # silent, not gone
+        assert text_of(page, "alive-badge") == "online"  # silent, not gone
         shots(page, "stale")
-        assert _text(page, "data-badge") == "stale"
+        assert text_of(page, "data-badge") == "stale"
         print(f"stale shown {after_silence:.3f} s after SIGSTOP, {after_last:.3f} s after the last state "
               f"(page age then {shown_age})")
     finally:
@@ -391,7 +378,7 @@ def test_the_stop_button_stops_the_arm_and_the_service(stack, page, shots):
     page.wait_for_function("document.getElementById('events').textContent.includes('stop command')",
                            timeout=5000)
     page.wait_for_function("document.getElementById('alive-badge').textContent === 'offline'", timeout=5000)
-    assert _text(page, "data-badge") == "stale"
+    assert text_of(page, "data-badge") == "stale"
     shots(page, "stopped")
     stop_logged_s = _logged_at(stack.service, "stop") + stack.arm.mono_minus_wall_s
     # the page, its server and Zenoh take part of the time on this loaded machine; the arm, little.
