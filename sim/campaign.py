@@ -47,14 +47,14 @@ import numpy as np
 
 from sim.kinematic import KinematicScenario, run_kinematic, sample_camera
 from sim.scene import MarkerSpec, ObstacleSpec, SceneSpec, load_scene
-from vscbf_service import camera_model as cm
-from vscbf_service.cbf import ObstacleMeasurement
 from vscbf_service.config import VscbfConfig
-from vscbf_service.controller import limit_speed
-from vscbf_service.core import PointMeasurement
+from vscbf_service.control import camera_model as cm
+from vscbf_service.control.cbf import ObstacleMeasurement
+from vscbf_service.control.controller import limit_speed
+from vscbf_service.control.core import PointMeasurement
+from vscbf_service.control.kinematics import UR3Kinematics
 from vscbf_service.frame import Frame, Intrinsics
 from vscbf_service.jsonable import jsonable
-from vscbf_service.kinematics import UR3Kinematics
 
 ARMS = ("exact", "paper", "off", "ibvs")
 #: the extra run of every trial that decides whether an obstacle blocks the way: the ``off``

@@ -6,11 +6,11 @@ obstacle, send the command through :class:`~sim.sim_robot.SimRobot` (``speedj``)
 advance the physics by one period. The safety filter is active in every phase; the
 scripted motions pass through it as reference velocities.
 
-The task is the service's own: :class:`vscbf_service.task.TaskSequencer` decides every
+The task is the service's own: :class:`vscbf_service.task.sequencer.TaskSequencer` decides every
 cycle of :func:`run_paper_task` (``ClosedLoop.cycle(..., plan_with=sequencer)``), phase by
 phase:
 
-1. ``excite``: joint motions around the start pose (``vscbf_service.excitation``)
+1. ``excite``: joint motions around the start pose (``vscbf_service.control.excitation``)
    fill the estimators' sample memories.
 2. ``servo_grasp``: servo the object's marker to y_d1 = [461, 460] (27a).
 3. ``approach``: a scripted Cartesian approach. The marker's centre is back-projected
@@ -49,28 +49,28 @@ from sim.clearance import Clearance, ClearanceMonitor
 from sim.render import RgbdRenderer
 from sim.scene import ROBOT_CLEARANCE_BODIES, SceneSpec, Simulation, build_model, load_scene
 from sim.sim_robot import SimRobot
-from vscbf_service import camera_model as cm
-from vscbf_service.cbf import ObstacleMeasurement
 from vscbf_service.config import VscbfConfig, config_dir, load_config
-from vscbf_service.core import ControlCore, ControlStep, PointMeasurement
+from vscbf_service.control import camera_model as cm
+from vscbf_service.control.cbf import ObstacleMeasurement
+from vscbf_service.control.core import ControlCore, ControlStep, PointMeasurement
+from vscbf_service.control.excitation import excitation_command
+from vscbf_service.control.kinematics import UR3Kinematics
 from vscbf_service.errors import VscbfError
-from vscbf_service.excitation import excitation_command
 from vscbf_service.frame import Frame
-from vscbf_service.kinematics import UR3Kinematics
-from vscbf_service.measurements import (
+from vscbf_service.perception import Perception, PerceptionResult, PointResult
+from vscbf_service.perception.measurements import (
     FEATURE_EXTENT,
     FeatureTracker,
     obstacle_measurements,
     point_measurement,
 )
-from vscbf_service.motion import (
+from vscbf_service.record.run_record import RECORD_FILE, CycleRecord, RunRecorder
+from vscbf_service.task.motion import (
     back_project,
     cartesian_velocity,
     down_rotation,
 )
-from vscbf_service.perception import Perception, PerceptionResult, PointResult
-from vscbf_service.run_record import RECORD_FILE, CycleRecord, RunRecorder
-from vscbf_service.task import Y_D1_PX, Y_D2_PX, TaskSequencer, TaskSettings
+from vscbf_service.task.sequencer import Y_D1_PX, Y_D2_PX, TaskSequencer, TaskSettings
 
 __all__ = [
     "Y_D1_PX", "Y_D2_PX", "ClosedLoop", "ExperimentSettings", "back_project", "cartesian_velocity",
@@ -306,7 +306,7 @@ class ClosedLoop:
         self.core.reset_target()
 
     def feature(self, point: PointResult) -> PointMeasurement | None:
-        """The tracked feature point (:class:`~vscbf_service.measurements.FeatureTracker`)."""
+        """The tracked feature point (:class:`~vscbf_service.perception.measurements.FeatureTracker`)."""
         meas = self.features(point, self.last_frame)
         self._register_corner(point)
         return meas

@@ -1,7 +1,7 @@
 """Kinematic closed loop through the *true* projection (no rendering).
 
 The robot is a perfect velocity source (joint velocities integrated exactly over
-each period); the camera is a :class:`~vscbf_service.camera_model.CameraTruth` that
+each period); the camera is a :class:`~vscbf_service.control.camera_model.CameraTruth` that
 the controller does not know. This is the proof of the control core on its own:
 everything the controller sees comes from ``camera_model.project`` with the truth.
 """
@@ -16,12 +16,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vscbf_service import camera_model as cm
-from vscbf_service.cbf import ObstacleMeasurement
 from vscbf_service.config import CameraBoundsConfig, VscbfConfig
-from vscbf_service.core import ControlCore, ControlStep, PointMeasurement
-from vscbf_service.excitation import excitation_command
-from vscbf_service.kinematics import UR3Kinematics
+from vscbf_service.control import camera_model as cm
+from vscbf_service.control.cbf import ObstacleMeasurement
+from vscbf_service.control.core import ControlCore, ControlStep, PointMeasurement
+from vscbf_service.control.excitation import excitation_command
+from vscbf_service.control.kinematics import UR3Kinematics
 
 #: the UR3 looking straight down at the table, camera about 0.29 m above it
 Q_START = np.array([0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0])

@@ -9,7 +9,7 @@ MJCF text (assembled with ElementTree), and :class:`Simulation` runs it.
 Frames and conventions:
 
 - The MuJoCo world frame **is the UR ``base`` frame** of ``ur3_robot.urdf`` (the frame
-  in which :class:`vscbf_service.kinematics.UR3Kinematics` reports poses). The URDF's
+  in which :class:`vscbf_service.control.kinematics.UR3Kinematics` reports poses). The URDF's
   ``base_link`` is rotated by π about z from it; the body ``tool0`` is the flange.
   Link frames, joint axes, limits and inertias are copied from the URDF, so
   ``tool0``'s pose equals ``UR3Kinematics().flange_pose(q)``.
@@ -47,9 +47,9 @@ import cv2
 import mujoco
 import numpy as np
 
-from vscbf_service.camera_model import rpy_matrix
+from vscbf_service.control.camera_model import rpy_matrix
+from vscbf_service.control.kinematics import ur3_urdf_path
 from vscbf_service.errors import ConfigError
-from vscbf_service.kinematics import ur3_urdf_path
 
 #: the fiducial dictionary of every scene (cv2.aruco.DICT_APRILTAG_36h11)
 MARKER_DICTIONARY = cv2.aruco.DICT_APRILTAG_36h11

@@ -155,10 +155,10 @@ class Harness:
     """The mock robot in this process and a :class:`Service` on a thread (its status: :attr:`status`)."""
 
     def __init__(self, tmp: Path, *, backend: str = "kinematic", cb3: bool = False, **service: Any):
-        from drivers.camera.mujoco_source import MujocoSource
+        from sim.camera_source import MujocoSource
         from sim.mock_robot.server import MockRobot, MockRobotConfig
         from sim.scene import load_scene
-        from vscbf_service.service import Service
+        from vscbf_service.runtime.service import Service
 
         scene = load_scene("paper")
         if backend == "kinematic":

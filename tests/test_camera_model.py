@@ -1,4 +1,4 @@
-"""vscbf_service.camera_model: the 39-parameter linear form (MATH.md §1–4) against the true camera.
+"""vscbf_service.control.camera_model: the 39-parameter linear form (MATH.md §1–4) against the true camera.
 
 Random joint vectors, random physical cameras inside ``camera.bounds`` and random points
 inside ``workspace.point_box_m``. Derivatives are checked against central finite
@@ -15,9 +15,9 @@ import numpy as np
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from vscbf_service import camera_model as cm
 from vscbf_service.config import CameraBoundsConfig, VscbfConfig
-from vscbf_service.kinematics import UR3Kinematics
+from vscbf_service.control import camera_model as cm
+from vscbf_service.control.kinematics import UR3Kinematics
 
 SETTINGS = settings(max_examples=40, deadline=None)
 CFG = VscbfConfig()

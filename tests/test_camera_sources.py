@@ -14,9 +14,9 @@ from fixtures.realsense_envs import ROOT, make_recording, run
 
 from drivers.camera import SOURCES, CameraSource, EndOfStream, SourceState, open_source, realsense_available
 from drivers.camera._align import align_depth_to_color
-from drivers.camera.mujoco_source import MujocoSource
 from drivers.camera.realsense import RealSenseSource
 from drivers.camera.recording_source import RecordingSource
+from sim.camera_source import MujocoSource
 from vscbf_service.errors import CameraError
 from vscbf_service.frame import Frame, Intrinsics
 
@@ -80,7 +80,8 @@ def test_frames_is_bounded():
 
 
 def test_registry_without_pyrealsense2():
-    assert "sim" in SOURCES
+    with pytest.raises(CameraError, match=r"sim\.camera_source\.MujocoSource"):
+        open_source("sim")
     if realsense_available():
         pytest.skip("pyrealsense2 is installed here")
     assert "realsense" not in SOURCES

@@ -23,11 +23,11 @@ from sim.campaign import (
 )
 from sim.experiment import preset_config
 from sim.scene import load_scene
-from vscbf_service import camera_model as cm
-from vscbf_service.cbf import ObstacleMeasurement, barrier
-from vscbf_service.core import PointMeasurement
+from vscbf_service.control import camera_model as cm
+from vscbf_service.control.cbf import ObstacleMeasurement, barrier
+from vscbf_service.control.core import PointMeasurement
+from vscbf_service.control.kinematics import UR3Kinematics
 from vscbf_service.frame import Frame, Intrinsics
-from vscbf_service.kinematics import UR3Kinematics
 
 CFG = preset_config("tuned")
 BASE = load_scene("paper")

@@ -1,4 +1,4 @@
-"""vscbf_service.cbf: the barrier h, its true rate, and the exact worst case (MATH.md §6)."""
+"""vscbf_service.control.cbf: the barrier h, its true rate, and the exact worst case (MATH.md §6)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vscbf_service import camera_model as cm
-from vscbf_service.cbf import (
+from vscbf_service.config import VscbfConfig
+from vscbf_service.control import camera_model as cm
+from vscbf_service.control.cbf import (
     ObstacleMeasurement,
     W_matrix,
     barrier,
@@ -20,9 +21,8 @@ from vscbf_service.cbf import (
     robust_weights,
     worst_case_rate,
 )
-from vscbf_service.config import VscbfConfig
+from vscbf_service.control.kinematics import UR3Kinematics
 from vscbf_service.errors import MeasurementError, VscbfError
-from vscbf_service.kinematics import UR3Kinematics
 
 CFG = VscbfConfig()
 BOUNDS = CFG.camera.bounds

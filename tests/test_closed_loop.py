@@ -19,9 +19,9 @@ from sim.kinematic import (
     sample_camera,
     scenario_for_camera,
 )
-from vscbf_service.camera_model import CameraTruth
 from vscbf_service.config import load_config
-from vscbf_service.kinematics import UR3Kinematics
+from vscbf_service.control.camera_model import CameraTruth
+from vscbf_service.control.kinematics import UR3Kinematics
 
 CFG = load_config()
 KIN = UR3Kinematics()

@@ -1,4 +1,4 @@
-"""vscbf_service.controller: û = −Âᵀ B Δy, uniformly scaled into the speed limits."""
+"""vscbf_service.control.controller: û = −Âᵀ B Δy, uniformly scaled into the speed limits."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from vscbf_service.config import VscbfConfig, gain_matrix
-from vscbf_service.controller import limit_speed, nominal_control
+from vscbf_service.control.controller import limit_speed, nominal_control
 
 SETTINGS = settings(max_examples=60, deadline=None)
 CFG = VscbfConfig()

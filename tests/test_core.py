@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from sim.kinematic import Q_START, default_scenario, measure
-from vscbf_service.cbf import ObstacleMeasurement
 from vscbf_service.config import load_config
-from vscbf_service.core import ControlCore, PointMeasurement
+from vscbf_service.control.cbf import ObstacleMeasurement
+from vscbf_service.control.core import ControlCore, PointMeasurement
 from vscbf_service.errors import MeasurementError, VscbfError
 
 
@@ -69,7 +69,7 @@ def test_bad_time_step_raises(primed):
 def test_sighting_box_contains_the_truth_for_any_camera_in_the_box():
     """The obstacle box refined at first sighting is sound: it holds the true θ_O."""
     from sim.kinematic import corner_camera, sample_camera
-    from vscbf_service import camera_model as cm
+    from vscbf_service.control import camera_model as cm
 
     cfg = load_config()
     core = ControlCore(cfg)

@@ -23,7 +23,9 @@ import pytest
 from browser import launch_browser, page_without_errors, screenshot_saver, text_of
 from service_process import free_port, wait_for
 
-from vscbf_service.core import ControlStep
+from vscbf_service.control.core import ControlStep
+from vscbf_service.control.estimator import EstimatorStatus
+from vscbf_service.control.safety_filter import ConstraintReport
 from vscbf_service.dashboard import (
     BucketRing,
     CommandRefusedError,
@@ -43,8 +45,6 @@ from vscbf_service.dashboard import (
 )
 from vscbf_service.dashboard.server import static_files
 from vscbf_service.errors import ConfigError, ProtocolError, VscbfError
-from vscbf_service.estimator import EstimatorStatus
-from vscbf_service.safety_filter import ConstraintReport
 from vscbf_service.telemetry import (
     CycleContext,
     TelemetryConfig,

@@ -1,4 +1,4 @@
-"""vscbf_service.estimator: Lyapunov identity (MATH.md §5), sample memory, discrete update."""
+"""vscbf_service.control.estimator: Lyapunov identity (MATH.md §5), sample memory, discrete update."""
 
 from __future__ import annotations
 
@@ -10,17 +10,17 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from vscbf_service import camera_model as cm
 from vscbf_service.config import VscbfConfig, gain_matrix
-from vscbf_service.controller import servo_term
-from vscbf_service.errors import MeasurementError, VscbfError
-from vscbf_service.estimator import (
+from vscbf_service.control import camera_model as cm
+from vscbf_service.control.controller import servo_term
+from vscbf_service.control.estimator import (
     AdaptiveEstimator,
     SampleMemory,
     check_measurement,
     gamma_diagonal,
 )
-from vscbf_service.kinematics import UR3Kinematics
+from vscbf_service.control.kinematics import UR3Kinematics
+from vscbf_service.errors import MeasurementError, VscbfError
 
 CFG = VscbfConfig()
 BOUNDS = CFG.camera.bounds

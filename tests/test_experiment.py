@@ -14,13 +14,13 @@ from sim.experiment import (
     run_paper_task,
     with_mode,
 )
-from sim.experiment_cli import main as experiment_main
 from sim.scene import load_scene
-from vscbf_service.core import PointMeasurement
+from vscbf_service.cli import main as vscbf_main
+from vscbf_service.control.core import PointMeasurement
 from vscbf_service.errors import VscbfError
 from vscbf_service.perception import ObstacleObservation, RegionSource
-from vscbf_service.plots import plot_run, series_from_record
-from vscbf_service.run_record import CycleRecord, RunRecorder, load_run_record
+from vscbf_service.record.run_record import CycleRecord, RunRecorder, load_run_record
+from vscbf_service.report.plots import plot_run, series_from_record
 
 
 def test_gain_presets():
@@ -118,7 +118,7 @@ def test_paper_task_on_the_default_scene(tmp_path):
 
 @pytest.mark.slow
 def test_experiment_paper_command_writes_summary_record_and_plots(tmp_path):
-    assert experiment_main(["paper", "--out", str(tmp_path)]) == 0
+    assert vscbf_main(["experiment", "paper", "--out", str(tmp_path)]) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     for key in ("min_h", "min_clearance_m", "final_pixel_error_px", "converged", "placed", "collisions",
                 "sim_time_s", "wall_time_s", "mode"):

@@ -1,4 +1,4 @@
-"""vscbf_service.intervals: sound enclosures of point values, tight trig ranges."""
+"""vscbf_service.control.intervals: sound enclosures of point values, tight trig ranges."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vscbf_service.intervals import IntervalArray, interval_cos, interval_sin
+from vscbf_service.control.intervals import IntervalArray, interval_cos, interval_sin
 
 SETTINGS = settings(max_examples=60, deadline=None)
 

@@ -1,4 +1,4 @@
-"""vscbf_service.kinematics: Pinocchio's UR3 against standard DH and finite differences."""
+"""vscbf_service.control.kinematics: Pinocchio's UR3 against standard DH and finite differences."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from vscbf_service.control.kinematics import FlangeState, UR3Kinematics, ur3_urdf_path
 from vscbf_service.errors import KinematicsError, VscbfError
-from vscbf_service.kinematics import FlangeState, UR3Kinematics, ur3_urdf_path
 
 # UR3 standard DH (FACTS.md; robotics-toolbox-python models/DH/UR3.py)
 DH_D = (0.1519, 0.0, 0.0, 0.11235, 0.08535, 0.0819)

@@ -15,10 +15,11 @@ import numpy as np
 import pytest
 from test_perception import square_centre, synthetic
 
-import vscbf_service.marker_search as marker_search_module
-import vscbf_service.perception as perception_module
-from vscbf_service.marker_search import BackgroundMarkerSearch
+import vscbf_service.perception.marker_search as marker_search_module
+import vscbf_service.perception.markers as markers_module
+import vscbf_service.perception.pipeline as perception_module
 from vscbf_service.perception import Outcome, Perception, PerceptionConfig
+from vscbf_service.perception.marker_search import BackgroundMarkerSearch
 
 
 def _loop_searches(monkeypatch):
@@ -234,10 +235,10 @@ def test_close_stops_the_worker_and_later_offers_are_refused():
 
 
 def test_each_thread_has_its_own_opencv_detectors():
-    here = perception_module._detector("full")
-    assert perception_module._detector("full") is here
+    here = markers_module._detector("full")
+    assert markers_module._detector("full") is here
     there = []
-    t = threading.Thread(target=lambda: there.append(perception_module._detector("full")))
+    t = threading.Thread(target=lambda: there.append(markers_module._detector("full")))
     t.start()
     t.join()
     assert there and there[0] is not here

@@ -20,8 +20,8 @@ from sim.mock_robot import MockRobot, MockRobotConfig
 from sim.mock_robot.cli import _run_lockstep, backend_factory, build_parser, main
 from sim.mock_robot.mujoco_backend import MuJoCoBackend
 from sim.scene import build_model, load_scene
+from vscbf_service.control.kinematics import UR3Kinematics
 from vscbf_service.errors import ConfigError
-from vscbf_service.kinematics import UR3Kinematics
 
 HOST = "127.0.0.1"
 PORTS = dict(rtde_port=0, secondary_port=0, realtime_port=0, dashboard_port=0)

@@ -29,7 +29,7 @@ from drivers.rtde.secondary import send_script
 from sim.mock_robot import KinematicBackend, MockRobot, MockRobotConfig
 from sim.mock_robot.cli import build_parser, config_from_args, register
 from sim.mock_robot.pose import TCPPoseModel
-from vscbf_service.kinematics import UR3Kinematics
+from vscbf_service.control.kinematics import UR3Kinematics
 
 HOST = "127.0.0.1"
 

@@ -10,20 +10,20 @@ import pytest
 
 from sim.render import RgbdRenderer
 from sim.scene import Simulation, build_model, load_scene, marker_image
+from vscbf_service.control.kinematics import UR3Kinematics
 from vscbf_service.frame import Frame, Intrinsics
-from vscbf_service.kinematics import UR3Kinematics
 from vscbf_service.perception import (
     Outcome,
     Perception,
     PerceptionConfig,
     RegionSource,
-    _diagonal_centre,
     detect_in_regions,
     detect_markers,
     feature_point,
     fit_support_plane,
     obstacle_observation,
 )
+from vscbf_service.perception.markers import _diagonal_centre
 
 K = Intrinsics(640, 480, 615.0, 615.0, 319.5, 239.5)
 CELL = 8  # px per tag cell: the black square is 64 px
@@ -320,7 +320,7 @@ def test_tracked_support_plane_is_the_ransac_plane():
 
 def _counting(monkeypatch):
     """Count the whole-frame searches (:func:`detect_markers`) that :class:`Perception` makes."""
-    import vscbf_service.perception as perception_module
+    import vscbf_service.perception.pipeline as perception_module
 
     calls = []
     real = perception_module.detect_markers

@@ -133,7 +133,7 @@ def test_recorder_refuses_changing_intrinsics(tmp_path):
 
 def test_cli_record_sim_then_replay(tmp_path, capsys):
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from drivers.camera.cli import main
+    from vscbf_service.cli.recordings import main
 
     out = tmp_path / "sim.bag"
     assert main(["record", "--source", "sim", "--out", str(out), "--frames", "3"]) == 0
@@ -155,7 +155,7 @@ def test_cli_record_sim_then_replay(tmp_path, capsys):
 
 
 def test_cli_errors_are_clear(tmp_path, capsys):
-    from drivers.camera.cli import main
+    from vscbf_service.cli.recordings import main
 
     assert main(["replay", str(tmp_path / "missing.bag")]) == 1
     assert "missing.bag: no such file" in capsys.readouterr().err
@@ -167,7 +167,7 @@ def test_cli_errors_are_clear(tmp_path, capsys):
 def test_cli_replays_and_rerecords_librealsense_files(tmp_path, capsys, version, suffix):
     from fixtures.realsense_envs import make_recording
 
-    from drivers.camera.cli import main
+    from vscbf_service.cli.recordings import main
 
     path = tmp_path / f"lrs{suffix}"
     expected = make_recording(version, path, "--frames", "3")

@@ -11,8 +11,8 @@ import pytest
 from drivers.robot import DEFAULT_MAX_ACCEL_RAD_S2, DEFAULT_MAX_COMMAND_TIME_S
 from drivers.rtde.client import RTDEClient, RTDEInUseError
 from drivers.rtde.control_script import RegisterMap
-from vscbf_service import config as config_module
 from vscbf_service.config import RtdeConfig, VscbfConfig, config_dir, config_from_mapping, load_config
+from vscbf_service.config import schema as config_module
 from vscbf_service.errors import ConfigError
 
 
@@ -95,7 +95,7 @@ def test_out_of_range_values_are_refused(tmp_path, text, key):
 
 
 def test_config_limits_are_the_drivers_command_limits():
-    # config.py does not import the drivers; its copies of their limits must agree
+    # the config schema does not import the drivers; its copies of their limits must agree
     assert config_module._MAX_SPEEDJ_ACCEL_RAD_S2 == DEFAULT_MAX_ACCEL_RAD_S2
     assert config_module._MAX_SPEEDJ_TIME_S == DEFAULT_MAX_COMMAND_TIME_S
 

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from sim.kinematic import sample_camera
-from vscbf_service import camera_model as cm
-from vscbf_service import cbf
-from vscbf_service.cbf import ObstacleMeasurement
 from vscbf_service.config import VscbfConfig
-from vscbf_service.kinematics import UR3Kinematics
-from vscbf_service.safety_filter import ObstacleRow, SafetyFilter
+from vscbf_service.control import camera_model as cm
+from vscbf_service.control import cbf
+from vscbf_service.control.cbf import ObstacleMeasurement
+from vscbf_service.control.kinematics import UR3Kinematics
+from vscbf_service.control.safety_filter import ObstacleRow, SafetyFilter
 
 Q0 = np.array([0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
 

@@ -19,8 +19,8 @@ from sim.scene import (
     scene_from_mapping,
     scenes_dir,
 )
+from vscbf_service.control.kinematics import UR3Kinematics
 from vscbf_service.errors import ConfigError
-from vscbf_service.kinematics import UR3Kinematics
 
 
 @pytest.fixture(scope="module")

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from vscbf_service import sdnotify
-from vscbf_service.sdnotify import SystemdNotifier
+from vscbf_service.runtime import sdnotify
+from vscbf_service.runtime.sdnotify import SystemdNotifier
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -106,7 +106,7 @@ def test_no_socket_is_a_no_op():
 
 def test_send_failure_is_reported_not_raised(tmp_path: Path, caplog: pytest.LogCaptureFixture):
     n = SystemdNotifier(environ={"NOTIFY_SOCKET": str(tmp_path / "nobody-listens")})
-    with caplog.at_level(logging.DEBUG, logger="vscbf_service.sdnotify"):
+    with caplog.at_level(logging.DEBUG, logger="vscbf_service.runtime.sdnotify"):
         assert n.ready() is False
         assert n.watchdog() is False
     assert n.failures == 2
@@ -158,7 +158,7 @@ def test_watchdog_if_due_without_watchdog_sends_nothing(path_socket: FakeNotifyS
 
 def test_module_functions_read_the_environment_in_a_fresh_process(fake_socket: FakeNotifySocket):
     code = (
-        "from vscbf_service import sdnotify as s\n"
+        "from vscbf_service.runtime import sdnotify as s\n"
         "assert s.watchdog_interval_s() == 1.5\n"
         "s.ready(); s.status('running'); s.watchdog(); s.stopping()\n"
     )

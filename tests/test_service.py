@@ -23,9 +23,9 @@ import numpy as np
 import pytest
 from service_harness import Harness, free_port
 
-from vscbf_service.camera_thread import FrameSlot
-from vscbf_service.run_record import load_run_record
-from vscbf_service.service import EXIT_PROTECTIVE_STOP, EXIT_ROBOT_LOST
+from vscbf_service.record.run_record import load_run_record
+from vscbf_service.runtime.camera_thread import FrameSlot
+from vscbf_service.runtime.service import EXIT_PROTECTIVE_STOP, EXIT_ROBOT_LOST
 
 FRAME_PERIOD_S = 1.0 / 30.0
 #: the mock's e-Series period [s]

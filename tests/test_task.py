@@ -9,7 +9,7 @@ import pytest
 
 from sim.kinematic import Q_START
 from vscbf_service.config import load_config
-from vscbf_service.kinematics import UR3Kinematics
+from vscbf_service.control.kinematics import UR3Kinematics
 from vscbf_service.perception import (
     MarkerDetection,
     Outcome,
@@ -17,7 +17,7 @@ from vscbf_service.perception import (
     PointObservation,
     PointResult,
 )
-from vscbf_service.task import FINAL_PHASES, PHASES, TaskSequencer
+from vscbf_service.task.sequencer import FINAL_PHASES, PHASES, TaskSequencer
 
 DT = 1.0 / 30.0
 

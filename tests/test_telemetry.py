@@ -19,10 +19,10 @@ import pytest
 import zenoh
 from service_process import free_port, wait_for
 
-from vscbf_service.core import ControlStep
+from vscbf_service.control.core import ControlStep
+from vscbf_service.control.estimator import EstimatorStatus
+from vscbf_service.control.safety_filter import ConstraintReport
 from vscbf_service.errors import ConfigError
-from vscbf_service.estimator import EstimatorStatus
-from vscbf_service.safety_filter import ConstraintReport
 from vscbf_service.telemetry import (
     CONFIG_FIELDS,
     CONSTRAINT_FIELDS,
@@ -37,10 +37,13 @@ from vscbf_service.telemetry import (
     CycleContext,
     TelemetryConfig,
     TelemetryPublisher,
+    access_control,
     event_message,
     jpeg_thumbnail,
     parse_command,
     state_message,
+    zenoh_config,
+    zenoh_config_dict,
 )
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -251,15 +254,15 @@ def test_config_defaults():
     assert cfg.multicast_scouting is False and cfg.image_max_hz == 5.0
     assert cfg.commands_enabled is False and cfg.allowed_command_peers == ()
     assert cfg.key("state") == "vscbf/ur3/state"
-    conf = cfg.zenoh_config_dict()
+    conf = zenoh_config_dict(cfg)
     assert conf == {
         "mode": "peer",
         "listen": {"endpoints": ["tcp/127.0.0.1:7447"]},
         "connect": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}},
     }
-    assert cfg.access_control() is None
-    cfg.zenoh_config()  # zenoh accepts it
+    assert access_control(cfg) is None
+    zenoh_config(cfg)  # zenoh accepts it
 
 
 def test_config_from_mapping():
@@ -284,7 +287,7 @@ def test_config_from_a_toml_table():
     """))
     cfg = TelemetryConfig.from_mapping(doc["telemetry"], file="service.toml")
     assert cfg.commands_enabled and cfg.allowed_command_peers == ("d45b0a1d",)
-    assert cfg.zenoh_config_dict()["access_control"]["subjects"][1]["zids"] == ["d45b0a1d"]
+    assert zenoh_config_dict(cfg)["access_control"]["subjects"][1]["zids"] == ["d45b0a1d"]
 
 
 @pytest.mark.parametrize(
@@ -325,7 +328,7 @@ def test_config_constructor_validates():
 
 def test_access_control_admits_commands_only_from_the_allowed_zids():
     cfg = TelemetryConfig(commands_enabled=True, allowed_command_peers=("a1", "b2"))
-    acl = cfg.zenoh_config_dict()["access_control"]
+    acl = zenoh_config_dict(cfg)["access_control"]
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     rules = {r["id"]: r for r in acl["rules"]}
     cmd = rules["vscbf-command-ingress"]
@@ -337,7 +340,7 @@ def test_access_control_admits_commands_only_from_the_allowed_zids():
     assert subjects["vscbf-command-peers"]["zids"] == ["a1", "b2"]
     policy = next(p for p in acl["policies"] if "vscbf-command-ingress" in p["rules"])
     assert policy["subjects"] == ["vscbf-command-peers"]
-    cfg.zenoh_config()  # zenoh 1.x accepts the section
+    zenoh_config(cfg)  # zenoh 1.x accepts the section
 
 
 # --------------------------------------------------------------------------- streams
@@ -585,7 +588,7 @@ def test_commands_are_off_by_default(port):
 def test_commands_when_enabled_stop_wins_and_other_peers_are_refused(port):
     allowed, other = "a1b2c3", "d4e5f6"
     with publisher(port, commands_enabled=True, allowed_command_peers=(allowed,)) as pub:
-        assert pub.cfg.zenoh_config_dict()["access_control"]["enabled"]
+        assert zenoh_config_dict(pub.cfg)["access_control"]["enabled"]
         # A peer that is not allowed: its puts are refused by Zenoh access control.
         with monitor(port, zid=other) as intruder:
             cmd = intruder.declare_publisher("vscbf/ur3/cmd")

@@ -2,12 +2,13 @@
 
 - :class:`RecordingSource`: RealSense recordings (ROS1 .bag, rosbag2 .db3) without
   librealsense, through :mod:`drivers.camera.rsbag` (a pyrealsense2-like surface);
-- :class:`MujocoSource`: the simulated eye-in-hand camera at given joint angles;
 - ``RealSenseSource`` (:mod:`drivers.camera.realsense`): a live D435i, registered only
   when pyrealsense2 imports (``pip install 'vscbf[realsense]'``);
 - :class:`BagRecorder`: any source's frames (and joint states) as a RealSense .bag.
 
-:func:`open_source` builds a source by name: ``"sim"``, ``"realsense"`` or a file path.
+:func:`open_source` builds a source by name: ``"realsense"`` or a file path. The simulated
+eye-in-hand camera implements the same face in the simulator's package
+(:class:`sim.camera_source.MujocoSource`): drivers never import the simulator.
 Heavy modules (MuJoCo, rosbags, OpenCV, pyrealsense2) load on first use.
 """
 
@@ -26,7 +27,6 @@ __all__ = [
     "BagRecorder",
     "CameraSource",
     "EndOfStream",
-    "MujocoSource",
     "RecordingSource",
     "SourceState",
     "open_source",
@@ -39,12 +39,6 @@ def realsense_available() -> bool:
     return importlib.util.find_spec("pyrealsense2") is not None
 
 
-def _sim(**kwargs: Any) -> CameraSource:
-    from drivers.camera.mujoco_source import MujocoSource
-
-    return MujocoSource(**kwargs)
-
-
 def _realsense(**kwargs: Any) -> CameraSource:
     from drivers.camera.realsense import RealSenseSource
 
@@ -52,17 +46,19 @@ def _realsense(**kwargs: Any) -> CameraSource:
 
 
 #: source factories by name; "realsense" only when pyrealsense2 is installed
-SOURCES: dict[str, Callable[..., CameraSource]] = {"sim": _sim}
+SOURCES: dict[str, Callable[..., CameraSource]] = {}
 if realsense_available():
     SOURCES["realsense"] = _realsense
 
 
 def open_source(spec: str, **kwargs: Any) -> CameraSource:
-    """A source by name (``"sim"``, ``"realsense"``) or a recording's path (.bag, .db3)."""
+    """A source by name (``"realsense"``) or a recording's path (.bag, .db3)."""
     if spec in SOURCES:
         return SOURCES[spec](**kwargs)
     if spec == "realsense":
         raise CameraError("realsense: pyrealsense2 is not installed; pip install 'vscbf[realsense]'")
+    if spec == "sim":
+        raise CameraError("sim: the simulated camera is sim.camera_source.MujocoSource(scene, ...)")
     path = Path(spec)
     if path.suffix in (".bag", ".db3") or path.exists():
         from drivers.camera.recording_source import RecordingSource
@@ -72,10 +68,6 @@ def open_source(spec: str, **kwargs: Any) -> CameraSource:
 
 
 def __getattr__(name: str) -> Any:
-    if name == "MujocoSource":
-        from drivers.camera.mujoco_source import MujocoSource
-
-        return MujocoSource
     if name == "RecordingSource":
         from drivers.camera.recording_source import RecordingSource
 

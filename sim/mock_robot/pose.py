@@ -3,7 +3,7 @@
 The controller reports the TCP in its base frame as ``(x, y, z, rx, ry, rz)``:
 position [m] and rotation vector (axis × angle, angle in [0, π]) [rad]. With no TCP
 offset configured, the TCP is the flange, ``tool0`` of ``ur3_robot.urdf``; the pose
-comes from :class:`vscbf_service.kinematics.UR3Kinematics`, never from hand-written
+comes from :class:`vscbf_service.control.kinematics.UR3Kinematics`, never from hand-written
 kinematics.
 """
 
@@ -14,7 +14,7 @@ from collections.abc import Sequence
 import numpy as np
 import pinocchio as pin
 
-from vscbf_service.kinematics import UR3Kinematics
+from vscbf_service.control.kinematics import UR3Kinematics
 
 
 class TCPPoseModel:

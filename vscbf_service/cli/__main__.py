@@ -1,0 +1,7 @@
+"""``python -m vscbf_service.cli``: the ``vscbf`` command."""
+
+import sys
+
+from vscbf_service.cli.app import main
+
+sys.exit(main())
