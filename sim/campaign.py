@@ -199,7 +199,8 @@ def make_trial(cfg: VscbfConfig, base: SceneSpec, index: int, seed: int, setting
 
     The task: carrying height, the place marker in view off-centre; servo it to y_d2.
     """
-    from sim.experiment import Y_D2_PX, down_rotation
+    from vscbf_service.task.motion import down_rotation
+    from vscbf_service.task.sequencer import Y_D2_PX
 
     cfg = campaign_config(cfg, settings)
     rng = _trial_rng(seed, index)
@@ -506,7 +507,9 @@ def run_trial_arm(job: TrialJob) -> dict[str, Any]:
     obstacle *blocks the way* when the unfiltered arm's swept gripper, camera and flange
     reach it (clearance ≤ 0). Ground-truth geometry, not any arm's contacts.
     """
-    from sim.experiment import RECORD_FILE, ClosedLoop, ExperimentSettings, with_mode
+    from sim.closed_loop import ClosedLoop, ExperimentSettings
+    from sim.experiment import with_mode
+    from vscbf_service.record.run_record import RECORD_FILE
 
     trial, arm, s = job.trial, job.arm, job.settings
     full = campaign_config(job.config, s)

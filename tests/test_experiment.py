@@ -6,19 +6,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import pytest
 
-from sim.experiment import (
-    ClosedLoop,
-    ExperimentSettings,
-    obstacle_measurements,
-    preset_config,
-    run_paper_task,
-    with_mode,
-)
+from sim.closed_loop import ClosedLoop, ExperimentSettings
+from sim.experiment import preset_config, run_paper_task, with_mode
 from sim.scene import load_scene
 from vscbf_service.cli import main as vscbf_main
 from vscbf_service.control.core import PointMeasurement
 from vscbf_service.errors import VscbfError
 from vscbf_service.perception import ObstacleObservation, RegionSource
+from vscbf_service.perception.measurements import obstacle_measurements
 from vscbf_service.record.run_record import CycleRecord, RunRecorder, load_run_record
 from vscbf_service.report.plots import plot_run, series_from_record
 
@@ -127,7 +122,7 @@ def test_experiment_paper_command_writes_summary_record_and_plots(tmp_path):
 
 
 def test_bench_reports_the_realtime_factor_and_per_frame_costs():
-    from sim.experiment import bench_closed_loop
+    from sim.bench import bench_closed_loop
 
     result = bench_closed_loop(sim_seconds=0.4)
     for key in ("realtime_factor", "render_median_ms", "perception_median_ms", "control_median_ms",
@@ -144,7 +139,7 @@ def test_bench_reports_the_realtime_factor_and_per_frame_costs():
 
 
 def test_bench_starts_where_it_is_told():
-    from sim.experiment import bench_closed_loop
+    from sim.bench import bench_closed_loop
 
     result = bench_closed_loop(sim_seconds=0.1, start="obstacles")
     assert result["frames"] == 3 and result["obstacles_visible_mean"] >= 2

@@ -1,7 +1,7 @@
 """``vscbf bench service``: the service loop's latency and the camera rate it sustains.
 
 The workload is the real one: the frames of a closed-loop run of the paper's task (the
-rendered simulation, ``sim.experiment.ClosedLoop``), taken from the place servo with
+rendered simulation, ``sim.closed_loop.ClosedLoop``), taken from the place servo with
 obstacle_a in view, so that perception finds the markers, both estimators update and
 the safety filter solves a QP whose constraint is active. These frames, with the joint
 angles they were rendered at, are replayed into the *whole* service (camera thread and
@@ -77,7 +77,7 @@ def record_bank(cfg: VscbfConfig, n_frames: int = 120) -> list[tuple[Frame, tupl
     os.environ.setdefault("MUJOCO_GL", "egl")
     import dataclasses as dc
 
-    from sim.experiment import ClosedLoop, ExperimentSettings
+    from sim.closed_loop import ClosedLoop, ExperimentSettings
     from sim.scene import load_scene
     from vscbf_service.task.sequencer import TaskSequencer
 

@@ -21,7 +21,8 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     import dataclasses
 
-    from sim.experiment import ExperimentSettings, preset_config, run_paper_task, with_mode
+    from sim.closed_loop import ExperimentSettings
+    from sim.experiment import preset_config, run_paper_task, with_mode
     from sim.scene import load_scene
     from vscbf_service.config import load_config
     from vscbf_service.record.run_record import load_run_record
@@ -76,7 +77,7 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
 
 def _cmd_bench_sim(args: argparse.Namespace) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from sim.experiment import bench_closed_loop
+    from sim.bench import bench_closed_loop
     from vscbf_service.config import load_config
 
     cfg = load_config(args.config) if args.config else None
