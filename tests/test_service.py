@@ -447,3 +447,79 @@ def test_a_killed_service_loses_at_most_the_last_second_of_its_run_record(tmp_pa
     assert rec.t_s.size > 30
     killed_t_s = started_t_s + (killed_wall - started_wall)  # the kill, in service time
     assert rec.t_s[-1] >= killed_t_s - 1.0, (rec.t_s[-1], killed_t_s)
+
+
+# ----------------------------------------------------------------------------- no motion without an operator
+
+
+def _write_run(root: Path, name: str, *events: dict[str, Any]) -> Path:
+    run = root / name
+    run.mkdir(parents=True)
+    (run / "events.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
+    return run
+
+
+def test_a_service_after_an_abnormal_exit_comes_up_held_and_once_never_does(tmp_path):
+    from vscbf_service.config import config_dir, load_config
+    from vscbf_service.runtime.run_cli import hold_reason
+
+    cfg = load_config(config_dir() / "sim.toml")
+    current = tmp_path / "c-now"
+    assert hold_reason(cfg, current, once=False) is None  # the first run
+    _write_run(tmp_path, "a-killed", {"kind": "started"}, {"kind": "phase"})  # SIGKILL: no exit event
+    why = hold_reason(cfg, current, once=False)
+    assert why is not None and "a-killed" in why and "without an exit event" in why
+    assert hold_reason(cfg, current, once=True) is None  # --once: the operator at the prompt
+    import os as _os
+    import time as _time
+    _write_run(tmp_path, "b-lost", {"kind": "exit", "data": {"exit_status": 3, "clean": False}})
+    _os.utime(tmp_path / "b-lost" / "events.jsonl", (_time.time() + 5, _time.time() + 5))
+    why = hold_reason(cfg, current, once=False)
+    assert why is not None and "status 3" in why
+    _write_run(tmp_path, "d-clean", {"kind": "exit", "data": {"exit_status": 0, "clean": True}})
+    _os.utime(tmp_path / "d-clean" / "events.jsonl", (_time.time() + 10, _time.time() + 10))
+    assert hold_reason(cfg, current, once=False) is None  # a clean stop: the next run may go
+    import dataclasses
+    held_cfg = dataclasses.replace(cfg, service=dataclasses.replace(cfg.service, start_held=True))
+    assert "start_held" in (hold_reason(held_cfg, current, once=False) or "")
+
+
+def test_a_service_restarted_after_sigkill_holds_the_arm_until_vscbf_start(tmp_path, mock_robot):
+    path = _service_config(tmp_path, mock_robot)
+    first = _start_service(path, tmp_path / "run1")
+    try:
+        _wait_for_event(tmp_path / "run1", "phase", first, 60)
+        first.kill()  # SIGKILL, as systemd's watchdog or an OOM kill would
+        first.communicate(timeout=30)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    run2 = tmp_path / "run2"
+    second = _start_service(path, run2)
+    try:
+        _wait_for_event(run2, "held", second, 60)
+        t_held = time.monotonic()
+        time.sleep(0.5)
+        while time.monotonic() - t_held < 3.0 and load_run_record(run2).t_s.size < 20:
+            time.sleep(0.1)
+        rec = load_run_record(run2)
+        assert rec.t_s.size >= 10  # the loop runs: perception, telemetry, the record
+        assert np.all(rec.u == 0.0)  # but nothing moves
+        events = [json.loads(line) for line in (run2 / "events.jsonl").read_text().splitlines()]
+        held = next(e for e in events if e["kind"] == "held")
+        assert "run1" in held["message"] and "without an exit event" in held["message"]
+        assert not [e for e in events if e["kind"] == "phase"]  # the task did not begin
+        out = subprocess.run([sys.executable, "-m", "vscbf_service.cli", "start", "--config", str(path)],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
+        _wait_for_event(run2, "phase", second, 30)  # excite begins once the operator started it
+        events = [json.loads(line) for line in (run2 / "events.jsonl").read_text().splitlines()]
+        assert any(e["kind"] == "start" and "vscbf start" in e["message"] for e in events)
+        second.send_signal(signal.SIGTERM)
+        second.communicate(timeout=30)
+        assert second.returncode == 0
+        last = json.loads((run2 / "events.jsonl").read_text().splitlines()[-1])
+        assert last["kind"] == "exit" and last["data"]["clean"] is True
+    finally:
+        if second.poll() is None:
+            second.kill()

@@ -408,6 +408,10 @@ class ServiceConfig:
     realsense_serial: str = ""
     #: start ``vscbf mock-robot`` when nothing listens on rtde.host:rtde_port (127.0.0.1 only)
     start_mock_robot: bool = False
+    #: always come up held: the arm stays stopped until an operator sends ``start`` (a
+    #: service also comes up held, whatever this says, after an abnormal exit of the
+    #: previous one: a restart by systemd, or a run record without a clean ``exit`` event)
+    start_held: bool = False
     mock_robot_backend: Literal["mujoco", "kinematic"] = "mujoco"
     #: how long to wait for a mock robot that the service started [s]
     mock_robot_start_timeout_s: float = 20.0

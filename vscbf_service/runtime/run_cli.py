@@ -47,6 +47,35 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                    help="exit when the task is over: status 0 only if it completed with every h_i >= 0")
     p.add_argument("--run-dir", default=None, help="directory of this run (default: service.run_dir/<time>)")
     p.set_defaults(func=_cmd_run)
+    s = subparsers.add_parser(
+        "start", help="end the hold of a service on this machine (an operator's start)",
+        description="Send the running service (found by service.run_dir/vscbf.pid) an operator's "
+                    "start: a service held after an abnormal exit, or by service.start_held, "
+                    "begins its task. Needs the right to signal it (the vscbf user or root).",
+    )
+    s.add_argument("--config", default=None,
+                   help=f"the service's configuration file (default: config/{DEFAULT_CONFIG})")
+    s.set_defaults(func=_cmd_start)
+
+
+def _cmd_start(args: argparse.Namespace) -> int:
+    import signal
+
+    path = Path(args.config) if args.config else config_dir() / DEFAULT_CONFIG
+    try:
+        cfg = load_config(path)
+    except ConfigError as error:
+        print(f"vscbf start: bad configuration: {error}", file=sys.stderr)
+        return 2
+    pid_file = Path(cfg.service.run_dir) / PID_FILE
+    try:
+        pid = int(pid_file.read_text().strip())
+        os.kill(pid, signal.SIGUSR1)
+    except (OSError, ValueError) as error:
+        print(f"vscbf start: no running service found through {pid_file}: {error}", file=sys.stderr)
+        return 1
+    print(f"vscbf start: start sent to the service (pid {pid})")
+    return 0
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -64,6 +93,60 @@ def _cmd_run(args: argparse.Namespace) -> int:
     sys.stderr.flush()
     logging.shutdown()
     os._exit(status)
+
+
+PID_FILE = "vscbf.pid"
+
+
+def previous_run_abnormal(run_root: Path, current: Path | None = None) -> str | None:
+    """Why the newest earlier run under ``run_root`` did not end cleanly, or None.
+
+    Clean: its ``events.jsonl`` ends with an ``exit`` event whose ``clean`` is true (status
+    0). A run killed (SIGKILL, the watchdog's SIGABRT), crashed, lost its robot or failed
+    to start has none, or an unclean one: the next service comes up held.
+    """
+    try:
+        runs = [p for p in run_root.iterdir() if (p / "events.jsonl").is_file()
+                and (current is None or p.resolve() != current.resolve())]
+    except OSError:
+        return None
+    if not runs:
+        return None
+    last = max(runs, key=lambda p: (p / "events.jsonl").stat().st_mtime)
+    exit_event = None
+    try:
+        with open(last / "events.jsonl", encoding="utf-8", errors="replace") as fh:
+            for line in fh:
+                if '"exit"' not in line:
+                    continue
+                try:
+                    event = json.loads(line)
+                except ValueError:
+                    continue
+                if event.get("kind") == "exit":
+                    exit_event = event
+    except OSError as error:
+        return f"the previous run {last.name}: events unreadable ({error})"
+    if exit_event is None:
+        return f"the previous run {last.name} ended without an exit event (killed or crashed)"
+    data = exit_event.get("data") or {}
+    if data.get("clean") is not True:
+        return (f"the previous run {last.name} exited abnormally "
+                f"(status {data.get('exit_status')}: {exit_event.get('message', '')})")
+    return None
+
+
+def hold_reason(cfg: VscbfConfig, run_dir: Path, *, once: bool) -> str | None:
+    """Why this service must come up held (no motion until an operator's ``start``), or None.
+
+    ``--once`` (an operator at the command line) is never held.
+    """
+    if once:
+        return None
+    why = previous_run_abnormal(run_dir.parent, run_dir)
+    if why is None and cfg.service.start_held:
+        why = "service.start_held: every start waits for an operator"
+    return why
 
 
 def _listening(host: str, port: int, timeout_s: float = 0.3) -> bool:
@@ -193,9 +276,10 @@ def run_service(
             ids = (svc.object_marker_id, svc.place_marker_id, svc.obstacle_marker_ids)
             given = svc.obstacle_names or tuple(f"obstacle_{i}" for i in svc.obstacle_marker_ids)
             names = dict(zip(svc.obstacle_marker_ids, given, strict=True))
+        held = hold_reason(cfg, run_dir, once=once)
         telemetry = TelemetryPublisher(cfg.telemetry).start()
         service = Service(cfg, camera, robot, run_dir, telemetry=telemetry, notifier=notifier, once=once,
-                          pace_hz=pace_hz, obstacle_names=names, marker_ids=ids)
+                          pace_hz=pace_hz, obstacle_names=names, marker_ids=ids, held=held)
         # The camera first, in its own thread: opening it (a MuJoCo model and GL context, a
         # USB device) holds the interpreter long enough to starve the control program's
         # watchdog if the robot were already connected.
@@ -216,6 +300,11 @@ def run_service(
             service.abandon(f"robot: {error}")
             return EXIT_ROBOT_LOST
         service.install_signal_handlers()
+        pid_file = Path(cfg.service.run_dir) / PID_FILE
+        try:
+            pid_file.write_text(f"{os.getpid()}\n")
+        except OSError as error:
+            log.warning("cannot write %s (vscbf start will not find this service): %s", pid_file, error)
         status = service.run()
         return status
     finally:

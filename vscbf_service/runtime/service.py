@@ -151,6 +151,7 @@ class Service:
         obstacle_names: dict[int, str] | None = None,
         marker_ids: tuple[int, int, tuple[int, ...]] = (0, 1, (2, 3, 4, 5)),
         clock: Callable[[], float] = time.monotonic,
+        held: str | None = None,
     ):
         self.cfg = cfg
         self.camera = camera
@@ -178,9 +179,12 @@ class Service:
         self.stats = ServiceStats()
         self.fault: Fault | None = None
         self.paused = False
+        #: why the service is held (no motion until an operator's ``start``), or None
+        self.held: str | None = held
         self.exit_status: int | None = None
         self.end_reason = ""
         self._stop_signal: int | None = None
+        self._start_requested: str | None = None
         self._stop_cause = ""
         self._t0 = clock()
         self._loop_started_s = self._t0
@@ -203,13 +207,22 @@ class Service:
         self._stop_cause = self._stop_cause or cause
         self.slot.wake()
 
+    def request_start(self, sender: str) -> None:
+        """An operator's ``start`` from outside the loop (thread- and signal-safe): ends a hold."""
+        self._start_requested = sender
+        self.slot.wake()
+
     def install_signal_handlers(self) -> None:
-        """SIGTERM and SIGINT request a stop (main thread only)."""
+        """SIGTERM and SIGINT request a stop; SIGUSR1 (``vscbf start``) a start (main thread only)."""
         def handler(signum: int, _frame: FrameType | None) -> None:
             self.request_stop(f"signal {signal.Signals(signum).name}", signum)
 
+        def start_handler(_signum: int, _frame: FrameType | None) -> None:
+            self.request_start("local operator (vscbf start, SIGUSR1)")
+
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, handler)
+        signal.signal(signal.SIGUSR1, start_handler)
 
     # ---------------------------------------------------------------- events
 
@@ -281,12 +294,13 @@ class Service:
     def _status(self) -> None:
         if self.telemetry is not None:
             self.telemetry.set_status(
-                task_state=self.task.phase, paused=self.paused,
+                task_state=self.task.phase, paused=self.paused, held=self.held,
                 fault=None if self.fault is None else {"kind": self.fault.kind, "cause": self.fault.cause},
                 cycles=self.stats.cycles, frames_dropped=self.slot.dropped, min_h_m=self.stats.min_h,
             )
         self.notifier.status(
             f"{self.task.phase}{' (paused)' if self.paused else ''}"
+            f"{' (held: ' + self.held + ')' if self.held else ''}"
             f"{'' if self.fault is None else ' fault: ' + self.fault.kind}"
         )
 
@@ -302,7 +316,10 @@ class Service:
         self.camera_thread.start_reading()
         self.event("started", f"service started: camera {self.camera.name}, run directory {self.run_dir}",
                    run_dir=str(self.run_dir))
-        self.notifier.ready(f"running: {self.task.phase}")
+        if self.held is not None:
+            self.event("held", f"held, the arm stopped, until an operator sends start: {self.held}",
+                       level="warning", reason=self.held)
+        self.notifier.ready(f"{'held' if self.held else 'running'}: {self.task.phase}")
         self._status()
         if self.marker_search is not None:
             self.marker_search.start()  # before _realtime: it must not inherit SCHED_FIFO
@@ -401,9 +418,17 @@ class Service:
                 self._stop_arm("paused")
                 self.event("paused", "pause command")
                 self._status()
+            elif cmd is Command.START:
+                self.request_start("Zenoh start command")
             elif cmd is Command.RESUME and self.paused:
                 self.paused = False
                 self.event("resumed", "resume command")
+                self._status()
+        if self._start_requested is not None:
+            sender, self._start_requested = self._start_requested, None
+            if self.held is not None:
+                self.event("start", f"started by an operator ({sender}) after: {self.held}", sender=sender)
+                self.held = None
                 self._status()
         if not self._stop_cause:
             return None
@@ -535,12 +560,12 @@ class Service:
         obstacles = obstacle_measurements(result, self.obstacle_names, self.size_px)
         bad_depth = [self.obstacle_names[o.marker_id] for o in result.obstacles
                      if o.outcome is Outcome.MISSING_DEPTH]
-        if self.paused or self.task.finished:
+        if self.paused or self.held is not None or self.task.finished:
             try:
                 step = self.core.step(q, dt, None, obstacles, phase=self.task.phase)
             except VscbfError as error:
                 step = self._idle_step(self.task.phase, str(error))
-            why = "paused" if self.paused else ""
+            why = "paused" if self.paused else ("held" if self.held is not None else "")
             self._after(frame, arrival_s, state, result, None, step, np.zeros(6), why, None, obstacles, t0)
             if self._moving:
                 self._stop_arm("holding")
@@ -726,6 +751,7 @@ class Service:
                                          CycleContext(self.now_s(), self.task.phase, q, None, None, 0.0))
         summary = self.summary()
         self.event("exit", f"service exits: {self.end_reason or self.task.phase}",
-                   completed=summary["completed"], min_h=summary["min_h"])
+                   completed=summary["completed"], min_h=summary["min_h"],
+                   exit_status=self.exit_status, clean=self.exit_status == EXIT_OK)
         self.writer.close()
         (self.run_dir / SUMMARY_FILE).write_text(json.dumps(jsonable(summary), indent=2))

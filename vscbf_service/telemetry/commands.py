@@ -16,6 +16,8 @@ class Command(enum.StrEnum):
     PAUSE = "pause"
     RESUME = "resume"
     STOP = "stop"
+    #: ends a hold (a service that came up after an abnormal exit); nothing else
+    START = "start"
 
 
 def parse_command(payload: bytes) -> Command | None:
@@ -47,28 +49,37 @@ class CommandInbox:
     """Commands received from Zenoh, for the control loop to poll (thread-safe).
 
     Stop always wins: a ``stop`` among the commands of one poll is what that poll
-    returns, and every later poll returns ``stop`` too. Otherwise a poll returns the
-    last of the pause/resume commands since the previous poll, or None.
+    returns, and every later poll returns ``stop`` too. Then a ``start`` received since
+    the previous poll; otherwise a poll returns the last of the pause/resume commands
+    since the previous poll, or None.
     """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._pending: list[Command] = []
         self._stopped = False
+        self._start = False
 
     def push(self, command: Command) -> None:
         """Record a command (any thread)."""
         with self._lock:
             if command is Command.STOP:
                 self._stopped = True
+            if command is Command.START:  # kept apart: a later pause/resume must not hide it
+                self._start = True
+                return
             self._pending.append(command)
 
     def poll(self) -> Command | None:
         """The command to act on now, or None (see the class docstring)."""
         with self._lock:
-            pending, self._pending = self._pending, []
             if self._stopped:
+                self._pending = []
                 return Command.STOP
+            if self._start:
+                self._start = False
+                return Command.START
+            pending, self._pending = self._pending, []
         return pending[-1] if pending else None
 
     @property
