@@ -7,6 +7,7 @@ The schema only; :mod:`vscbf_service.telemetry` turns it into a Zenoh configurat
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import math
 import re
 from collections.abc import Mapping, Sequence
@@ -17,14 +18,39 @@ from typing import Any, Literal
 from vscbf_service.errors import ConfigError
 from vscbf_service.jsonable import jsonable
 
-__all__ = ["TelemetryConfig"]
+__all__ = ["TelemetryConfig", "endpoint_host", "is_loopback_endpoint"]
 
 _MODES = ("peer", "client", "router")
 _OVERFLOW = ("drop_oldest", "drop_newest")
 _CHUNK = re.compile(r"^[A-Za-z0-9_.-]+$")
 _ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
-# Zenoh IDs: lowercase hex, at most 128 bits, no leading zero (zenoh refuses it).
-_ZID = re.compile(r"^[1-9a-f][0-9a-f]{0,31}$")
+#: an identity: a certificate common name or a user name (no wildcards, no spaces)
+_IDENTITY = re.compile(r"^[A-Za-z0-9_.@-]{1,64}$")
+#: link protocols that authenticate and encrypt (with certificates)
+_TLS_PROTOCOLS = ("tls", "quic")
+_TLS_KEYS = ("tls_root_ca", "tls_certificate", "tls_private_key")
+
+
+def endpoint_host(endpoint: str) -> tuple[str, str]:
+    """The protocol and the host of a Zenoh endpoint (``tcp/[::1]:7447#iface=lo`` -> tcp, ::1)."""
+    proto, _, rest = endpoint.partition("/")
+    rest = rest.split("#", 1)[0].split("?", 1)[0]
+    if rest.startswith("["):
+        return proto, rest[1:].split("]", 1)[0]
+    return proto, rest.rsplit(":", 1)[0] if ":" in rest else rest
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """Whether an endpoint only listens on this machine (loopback, or a Unix socket)."""
+    proto, host = endpoint_host(endpoint)
+    if proto.startswith("unixsock") or proto in ("unixpipe", "vsock"):
+        return proto != "vsock"
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name, an interface wildcard: assume it reaches the network
+        return False
 
 
 
@@ -48,12 +74,35 @@ def _problem(v: Mapping[str, Any]) -> tuple[str, str] | None:
         return "queue_size", f"must be >= 1, got {v['queue_size']}"
     if v["overflow"] not in _OVERFLOW:
         return "overflow", f"must be one of {', '.join(_OVERFLOW)}, got {v['overflow']!r}"
-    for zid in v["allowed_command_peers"]:
-        if not _ZID.match(zid):
-            return ("allowed_command_peers",
-                    f"a Zenoh ID is 1 to 32 lowercase hex digits without a leading 0, got {zid!r}")
-    if v["commands_enabled"] and not v["allowed_command_peers"]:
-        return "allowed_command_peers", "commands_enabled needs the Zenoh IDs of the peers allowed to command"
+    for identity in v["operator_identities"]:
+        if not _IDENTITY.match(identity):
+            return ("operator_identities", "an identity is a certificate common name or a user name "
+                    f"(1 to 64 of letters, digits, _ . @ -), got {identity!r}")
+    tls_given = [k for k in _TLS_KEYS if v[k]]
+    if tls_given and len(tls_given) != len(_TLS_KEYS):
+        missing = next(k for k in _TLS_KEYS if not v[k])
+        return missing, f"mutual TLS needs all of {', '.join('telemetry.' + k for k in _TLS_KEYS)}"
+    tls = bool(tls_given) or bool(v["zenoh_config"])
+    if tls_given:
+        for name in ("listen", "connect"):
+            for endpoint in v[name]:
+                if endpoint_host(endpoint)[0] not in _TLS_PROTOCOLS:
+                    return name, f"with telemetry.tls_* every endpoint is tls/..., got {endpoint!r}"
+    if v["mode"] != "client":
+        for endpoint in v["listen"]:
+            if is_loopback_endpoint(endpoint):
+                continue
+            if endpoint_host(endpoint)[0] not in _TLS_PROTOCOLS or not tls:
+                return ("listen", f"{endpoint!r} listens beyond this machine without TLS: use "
+                        "tls/<address>:<port> with telemetry.tls_root_ca, tls_certificate and "
+                        "tls_private_key (vscbf certs init), or listen on 127.0.0.1")
+    if v["commands_enabled"]:
+        if not v["operator_identities"]:
+            return ("operator_identities", "commands_enabled needs the identities (certificate common "
+                    "names or user names) of the operators allowed to command")
+        if not tls:
+            return ("commands_enabled", "commands need authenticated operators: set telemetry.tls_* "
+                    "(mutual TLS, vscbf certs init) or telemetry.zenoh_config (TLS or user/password)")
     if not (math.isfinite(v["close_timeout_s"]) and v["close_timeout_s"] > 0):
         return "close_timeout_s", f"must be finite and > 0 s, got {v['close_timeout_s']}"
     return None
@@ -79,10 +128,21 @@ class TelemetryConfig:
     queue_size: int = 64
     #: which message a full queue gives up: the oldest (keeps the stream fresh) or the newest
     overflow: Literal["drop_oldest", "drop_newest"] = "drop_oldest"
-    #: subscribe to vscbf/<robot>/cmd (pause, resume, stop)
+    #: subscribe to vscbf/<robot>/cmd (pause, resume, stop, start)
     commands_enabled: bool = False
-    #: Zenoh IDs (hex) of the peers allowed to put commands, enforced by Zenoh access control
-    allowed_command_peers: tuple[str, ...] = ()
+    #: the operators: certificate common names (mutual TLS) or user names (user/password)
+    #: whose peers may put commands, enforced by Zenoh access control; never served to peers
+    operator_identities: tuple[str, ...] = ()
+    #: the CA certificate (PEM) that signed every peer's certificate: mutual TLS on; a
+    #: relative path is relative to the configuration file
+    tls_root_ca: str = ""
+    #: the service's certificate (PEM, common name vscbf-service), as TLS server and client
+    tls_certificate: str = ""
+    #: the service's private key (PEM)
+    tls_private_key: str = ""
+    #: a Zenoh JSON5 configuration file for what this table does not set (e.g. transport:
+    #: TLS, user/password); mode, endpoints, scouting and access control stay this table's
+    zenoh_config: str = ""
     #: how long close() waits for the session to be undeclared and closed [s]
     close_timeout_s: float = 2.0
 
@@ -102,6 +162,10 @@ class TelemetryConfig:
         if not isinstance(data, Mapping):
             raise ConfigError(f"must be a table, got {type(data).__name__}", file=file, key=section)
         fields = {f.name: f for f in dataclasses.fields(cls)}
+        if "allowed_command_peers" in data:
+            raise ConfigError("Zenoh IDs are not identities (any peer can claim one) and are no longer "
+                              "accepted: list certificate common names or user names in "
+                              "telemetry.operator_identities", file=file, key=f"{section}.allowed_command_peers")
         unknown = sorted(set(data) - set(fields))
         if unknown:
             raise ConfigError(
@@ -130,6 +194,10 @@ class TelemetryConfig:
             elif not isinstance(value, str):
                 raise ConfigError(f"must be a string, got {value!r}", file=file, key=key)
             values[name] = value
+        base = Path(file).parent if file is not None else None
+        for name in (*_TLS_KEYS, "zenoh_config"):
+            if values.get(name) and base is not None and not Path(values[name]).is_absolute():
+                values[name] = str(base / values[name])
         problem = _problem({name: values.get(name, f.default) for name, f in fields.items()})
         if problem is not None:
             raise ConfigError(problem[1], file=file, key=f"{section}.{problem[0]}")
@@ -139,6 +207,20 @@ class TelemetryConfig:
         """The key expression ``vscbf/<robot>/<leaf>``."""
         return f"vscbf/{self.robot}/{leaf}"
 
+    @property
+    def tls(self) -> bool:
+        """Whether the session uses mutual TLS from this table's tls_* keys."""
+        return bool(self.tls_root_ca)
+
+    def files(self) -> dict[str, str]:
+        """The files this table names, by key (``telemetry.tls_root_ca``: path)."""
+        return {f"telemetry.{k}": getattr(self, k) for k in (*_TLS_KEYS, "zenoh_config") if getattr(self, k)}
+
     def as_dict(self) -> dict[str, Any]:
         """The configuration as plain JSON-able values."""
         return {f.name: jsonable(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    def public_dict(self) -> dict[str, Any]:
+        """What peers may be told: everything but the operators and the file paths."""
+        hidden = {"operator_identities", *_TLS_KEYS, "zenoh_config"}
+        return {k: v for k, v in self.as_dict().items() if k not in hidden}

@@ -22,7 +22,7 @@ __all__ = ["DEFAULT_CONNECT", "DashboardConfig"]
 #: where the service listens by default (TelemetryConfig.listen)
 DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
 _ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
-# As telemetry.py checks allowed_command_peers: lowercase hex, <= 128 bits, no leading 0.
+# Zenoh IDs: lowercase hex, <= 128 bits, no leading 0 (a name, never an identity).
 _ZID = re.compile(r"^[1-9a-f][0-9a-f]{0,31}$")
 
 
@@ -41,7 +41,8 @@ class DashboardConfig:
     mode: Literal["client", "peer"] = "peer"
     #: robots to watch from the start, besides those discovered (vscbf/<robot>/...)
     robots: tuple[str, ...] = ()
-    #: the session's Zenoh ID (lowercase hex), for the service's allowed_command_peers; None: random
+    #: the session's Zenoh ID (lowercase hex); None: random. Not an identity: commands are
+    #: admitted by the certificate's common name or the user name (the service's operator_identities)
     zid: str | None = None
     #: a Zenoh json5 config to start from (e.g. deploy/zenoh-dashboard.json5)
     zenoh_config_file: Path | None = None
@@ -127,6 +128,32 @@ class DashboardConfig:
             raise ConfigError(f"cannot build the Zenoh config: {error}",
                               file=self.zenoh_config_file, key="dashboard") from error
         return conf
+
+    def identity(self) -> str:
+        """Who this dashboard is to the service: its certificate's common name, or its user name.
+
+        Read from ``zenoh_config_file`` (``transport/link/tls/connect_certificate`` or
+        ``transport/auth/usrpwd/user``); empty without one. Sent with each command for the
+        service's audit; what admits the command is the service's access control.
+        """
+        if self.zenoh_config_file is None:
+            return ""
+        import zenoh
+
+        try:
+            conf = zenoh.Config.from_file(str(self.zenoh_config_file))
+            cert = json.loads(conf.get_json("transport/link/tls/connect_certificate"))
+            user = json.loads(conf.get_json("transport/auth/usrpwd/user"))
+        except Exception:  # zenoh's own error type; zenoh_config() reports it
+            return ""
+        if cert:
+            from vscbf_service.telemetry.certs import common_name
+
+            try:
+                return common_name(cert)
+            except (OSError, ValueError):
+                return ""
+        return str(user or "")
 
     def as_dict(self) -> dict[str, Any]:
         """The configuration as plain JSON-able values (what the page is told)."""

@@ -129,7 +129,8 @@ class _Robot:
         self.alive: bool | None = None
         self.status: dict[str, Any] | None = None
         self.status_rx_s: float | None = None
-        self.allowed_command_peers: tuple[str, ...] | None = None
+        #: the service's public configuration (its config reply), once received
+        self.config: dict[str, Any] | None = None
 
     def note(self, unix_s: float, kind: str, message: str, level: str = "info") -> None:
         self.events.append(EventRecord(unix_s, level, kind, message, source="dashboard"))
@@ -173,11 +174,8 @@ class _Robot:
                                               "(telemetry.commands_enabled = false)")
         if own_zid is None:
             return CommandAvailability(False, "the dashboard's Zenoh session is not open")
-        if self.allowed_command_peers is not None and own_zid not in self.allowed_command_peers:
-            return CommandAvailability(
-                False, f"this dashboard's Zenoh ID {own_zid} is not in the service's "
-                       f"telemetry.allowed_command_peers ({', '.join(self.allowed_command_peers)}); "
-                       "start the dashboard with --zid set to one of them")
+        # Who may command is the service's access control's business (operator identities,
+        # never served): a command from a viewer's certificate is dropped there.
         return CommandAvailability(True)
 
 
@@ -271,7 +269,7 @@ class Fleet:
                            f"{robot.name}'s liveliness token {'appeared' if alive else 'went away'}",
                            level="info" if alive else "warning")
                 if alive:  # a (re)started service may have another configuration
-                    robot.allowed_command_peers = None
+                    robot.config = None
             robot.alive = alive
         return True
 
@@ -289,18 +287,15 @@ class Fleet:
             robot.status_rx_s = self._clock()
 
     def on_config(self, name: str, payload: bytes) -> None:
-        """A reply of ``vscbf/<robot>/config``: who may command this robot."""
+        """A reply of ``vscbf/<robot>/config``: the service's public configuration."""
         try:
             config = parse_config(payload)
         except ProtocolError as error:
             with self._lock:
                 self._bad_locked(self._robot_locked(name), "config", error)
             return
-        telemetry = config.get("telemetry")
-        peers = telemetry.get("allowed_command_peers") if isinstance(telemetry, dict) else None
         with self._lock:
-            self._robot_locked(name).allowed_command_peers = (
-                tuple(str(p) for p in peers) if isinstance(peers, list) else None)
+            self._robot_locked(name).config = dict(config)
 
     def add(self, name: str) -> None:
         """Know ``name`` before it has sent anything (a robot to watch by name)."""
@@ -434,10 +429,10 @@ class Fleet:
             return robot.image, robot.image_meta, robot.image_index
 
     def needs_config(self, name: str) -> bool:
-        """Whether ``name``'s command peers are still unknown."""
+        """Whether ``name``'s configuration is still unknown."""
         with self._lock:
             robot = self._robots.get(name)
-            return robot is not None and robot.allowed_command_peers is None
+            return robot is not None and robot.config is None
 
     @staticmethod
     def valid_name(name: str) -> bool:

@@ -84,6 +84,8 @@ class ZenohLink:
         self._peers: tuple[str, ...] = ()
         self._routers: tuple[str, ...] = ()
         self._error = ""
+        #: this dashboard's identity (certificate common name or user name), sent with commands
+        self._identity = config.identity() or "unnamed"
         self._dropped = 0
         self._attempts = 0
         self._closed = False
@@ -165,7 +167,7 @@ class ZenohLink:
             session = self._session
         if session is None:
             raise DashboardError(f"{command.value} not sent to {robot}: the Zenoh session is not open")
-        payload = json.dumps({"schema": SCHEMA_CMD, "command": command.value})
+        payload = json.dumps({"schema": SCHEMA_CMD, "command": command.value, "sender": self._identity})
         try:
             session.put(f"vscbf/{robot}/cmd", payload, encoding=zenoh.Encoding.APPLICATION_JSON,
                         congestion_control=zenoh.CongestionControl.BLOCK,

@@ -312,7 +312,9 @@ class Service:
         if self.telemetry is not None:
             from vscbf_service.record.run_dir import config_as_dict
 
-            self.telemetry.set_config(config_as_dict(self.cfg))
+            served = config_as_dict(self.cfg)
+            served["telemetry"] = self.cfg.telemetry.public_dict()  # never the operators or key paths
+            self.telemetry.set_config(served)
         self.camera_thread.start_reading()
         self.event("started", f"service started: camera {self.camera.name}, run directory {self.run_dir}",
                    run_dir=str(self.run_dir))

@@ -17,11 +17,12 @@ from __future__ import annotations
 
 import datetime as dt
 import ipaddress
+import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["SERVICE_CN", "common_name", "init_certs", "issue"]
+__all__ = ["SERVICE_CN", "common_name", "init_certs", "issue", "peer_zenoh_config"]
 
 #: the common name of the service's certificate
 SERVICE_CN = "vscbf-service"
@@ -117,16 +118,46 @@ def issue(directory: str | Path, stem: str, cn: str, sans: Sequence[str] = ()) -
     return cert_path, key_path
 
 
+def peer_zenoh_config(directory: str | Path, stem: str, connect: Sequence[str] = ("tls/localhost:7447",),
+                      *, mode: str = "client") -> dict[str, object]:
+    """A dashboard's Zenoh configuration with ``<stem>``'s certificate (mutual TLS, no listening).
+
+    ``connect``: the service's endpoints (``tls/<robot PC's address>:7447``; the address
+    must be one the service's certificate is valid for, ``--san``).
+    """
+    directory = Path(directory).resolve()
+    return {
+        "mode": mode,
+        "connect": {"endpoints": list(connect)},
+        "listen": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"link": {"tls": {
+            "root_ca_certificate": str(directory / "ca.pem"),
+            "enable_mtls": True,
+            "connect_certificate": str(directory / f"{stem}.pem"),
+            "connect_private_key": str(directory / f"{stem}.key"),
+            "verify_name_on_connect": True,
+        }}},
+    }
+
+
 def init_certs(directory: str | Path, *, operators: Sequence[str] = ("operator",),
-               viewers: Sequence[str] = ("viewer",), sans: Sequence[str] = ()) -> dict[str, Path]:
-    """The CA, the service's certificate and one per operator and viewer; the files by role."""
+               viewers: Sequence[str] = ("viewer",), sans: Sequence[str] = (),
+               connect: Sequence[str] = ("tls/localhost:7447",)) -> dict[str, Path]:
+    """The CA, the service's certificate and one per operator and viewer; the files by role.
+
+    Each operator and viewer also gets ``zenoh-<stem>.json5``, a dashboard configuration
+    (``vscbf dashboard --zenoh-config``) that connects to ``connect`` with that certificate.
+    """
     directory = Path(directory)
     out: dict[str, Path] = {"ca": directory / "ca.pem"}
     out["service"], _ = issue(directory, "service", SERVICE_CN, sans)
-    for name in operators:
-        out[f"operator-{name}"], _ = issue(directory, f"operator-{name}", f"operator-{name}")
-    for name in viewers:
-        out[f"viewer-{name}"], _ = issue(directory, f"viewer-{name}", f"viewer-{name}")
+    stems = [f"operator-{name}" for name in operators] + [f"viewer-{name}" for name in viewers]
+    for stem in stems:
+        out[stem], _ = issue(directory, stem, stem)
+        conf = directory / f"zenoh-{stem}.json5"
+        _write(conf, (json.dumps(peer_zenoh_config(directory, stem, connect), indent=2) + "\n").encode(), False)
+        out[f"zenoh-{stem}"] = conf
     return out
 
 

@@ -20,6 +20,22 @@ class Command(enum.StrEnum):
     START = "start"
 
 
+def command_sender(payload: bytes) -> str:
+    """The identity a ``vscbf.cmd/1`` payload names as its sender (``sender``), or ``unnamed``.
+
+    Only operator-role peers get a command through the access control, so this is one
+    of ``telemetry.operator_identities``' peers; which one, the peer itself says.
+    """
+    try:
+        obj = json.loads(payload[:1024].decode("utf-8"))
+    except (UnicodeDecodeError, ValueError):
+        return "unnamed"
+    sender = obj.get("sender") if isinstance(obj, dict) else None
+    if isinstance(sender, str) and 0 < len(sender) <= 64 and sender.isprintable():
+        return sender
+    return "unnamed"
+
+
 def parse_command(payload: bytes) -> Command | None:
     """A command from a ``cmd`` payload (``stop`` or ``{"command": "stop"}``), None if invalid."""
     if len(payload) > 1024:

@@ -29,7 +29,7 @@ import numpy as np
 
 from vscbf_service.config.telemetry import TelemetryConfig
 from vscbf_service.telemetry.access import zenoh_config
-from vscbf_service.telemetry.commands import Command, CommandInbox, parse_command
+from vscbf_service.telemetry.commands import Command, CommandInbox, command_sender, parse_command
 from vscbf_service.telemetry.messages import (
     SCHEMA_CONFIG,
     SCHEMA_IMAGE,
@@ -130,6 +130,9 @@ class TelemetryPublisher:
         self._service_status: dict[str, Any] = {}
         self._last_state: dict[str, Any] | None = None
         self._commands = CommandInbox()
+        #: refused commands not yet reported: the count, and when the last report went out
+        self._refused_pending = 0
+        self._refused_reported_s = -math.inf
         self._in_flight = 0
         self._closing = False
         self._closed = False
@@ -370,7 +373,7 @@ class TelemetryPublisher:
         with self._cv:
             config = self._config_snapshot
         return {"schema": SCHEMA_CONFIG, "robot": self.cfg.robot, "config": config,
-                "telemetry": self.cfg.as_dict()}
+                "telemetry": self.cfg.public_dict()}
 
     # -- the worker -----------------------------------------------------------------------
 
@@ -380,16 +383,34 @@ class TelemetryPublisher:
         log.log(level, "telemetry %s failed: %s", what, error)
 
     def _on_command(self, sample: zenoh.Sample) -> None:
-        # Runs on a Zenoh thread: decode and queue only (no Zenoh calls, no waiting).
-        command = parse_command(sample.payload.to_bytes())
+        # Runs on a Zenoh thread: decode and queue only (no Zenoh calls, no waiting). Only
+        # operator-role peers get here (the access control drops everyone else's puts).
+        payload = sample.payload.to_bytes()
+        command = parse_command(payload)
+        sender = command_sender(payload)
         if command is not None:
             self._commands.push(command)  # before it is counted: a counted command can be polled
         with self._cv:
             self._n["commands_received" if command is not None else "commands_rejected"] += 1
-        if command is None:
-            self.publish_event("command_rejected", "not a command (pause, resume, stop)", level="warning")
+            if command is None:
+                self._refused_pending += 1
+        if command is not None:
+            self.publish_event("command", f"received {command.value} from {sender}",
+                               data={"command": command.value, "sender": sender, "accepted": True})
         else:
-            self.publish_event("command", f"received {command.value}", data={"command": command.value})
+            log.warning("command refused (not pause, resume, stop or start) from %s", sender)
+        self._report_refused()
+
+    def _report_refused(self, force: bool = False) -> None:
+        """One ``commands_refused`` event a second at most, with the count (a flood is one event/s)."""
+        now = self._clock()
+        with self._cv:
+            if not self._refused_pending or (not force and now - self._refused_reported_s < 1.0):
+                return
+            count, self._refused_pending = self._refused_pending, 0
+            self._refused_reported_s = now
+        self.publish_event("commands_refused", f"{count} command(s) refused: not pause, resume, stop or start",
+                           level="warning", data={"count": count, "accepted": False})
 
     def _run(self) -> None:
         import zenoh
@@ -473,6 +494,7 @@ class TelemetryPublisher:
                           attachment=json.dumps(meta, separators=(",", ":")))
             with self._cv:
                 self._in_flight = 0
+            self._report_refused(force=closing)
             self._answer(session, status_q, config_q)
             if closing:
                 return

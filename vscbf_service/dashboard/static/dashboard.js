@@ -294,6 +294,7 @@
     S.windowS = Number($("window-select").value);
     $("btn-pause").addEventListener("click", () => sendCommand("pause"));
     $("btn-resume").addEventListener("click", () => sendCommand("resume"));
+    $("btn-start").addEventListener("click", () => sendCommand("start"));
     $("btn-stop").addEventListener("click", () => sendCommand("stop"));
     $("watch-form").addEventListener("submit", async (e) => {
       e.preventDefault();
