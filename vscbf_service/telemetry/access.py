@@ -7,7 +7,7 @@ certificate (mutual TLS, ``telemetry.tls_*``) or its user name (user/password, i
 The access control is always on (default deny), whatever ``commands_enabled`` says:
 
 - every connected peer may subscribe (also to liveliness) and query within
-  ``vscbf/<robot>/**``, and receives what the service sends there;
+  ``vscbf/**``, and receives what the service sends within ``vscbf/<robot>/**``;
 - no peer may put, delete, reply, declare a queryable or a liveliness token there:
   only the service (this session) publishes ``vscbf/<robot>/**``; forged state, events
   or ghost robots are dropped at the service and reach no dashboard;
@@ -52,8 +52,10 @@ def access_control(cfg: TelemetryConfig) -> dict[str, Any]:
     rules: list[dict[str, Any]] = [
         {"id": "vscbf-egress", "permission": "allow", "flows": ["egress"],
          "messages": list(_EGRESS_MESSAGES), "key_exprs": scope},
+        # vscbf/** (not only this robot's keys): a dashboard's discovery (vscbf/*/state,
+        # vscbf/*/alive) is a superset of vscbf/<robot>/**, which a rule on the latter misses
         {"id": "vscbf-monitor-ingress", "permission": "allow", "flows": ["ingress"],
-         "messages": list(_MONITOR_INGRESS_MESSAGES), "key_exprs": scope},
+         "messages": list(_MONITOR_INGRESS_MESSAGES), "key_exprs": ["vscbf/**"]},
     ]
     subjects: list[dict[str, Any]] = [{"id": "vscbf-anyone"}]
     policies: list[dict[str, Any]] = [

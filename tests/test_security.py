@@ -1,0 +1,354 @@
+"""Safe deployment: identities from mutual TLS, Zenoh access control, TLS beyond loopback.
+
+Every session here is real Zenoh over real TLS on 127.0.0.1, with certificates that
+``vscbf certs init`` makes. A forger is a separate session (a session's own puts reach its
+own subscribers locally, through no access control).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+from service_process import free_port, wait_for
+from test_telemetry import CTX, Inbox, make_step, query_json
+
+from vscbf_service.config import config_dir, load_config
+from vscbf_service.config.telemetry import TelemetryConfig
+from vscbf_service.errors import ConfigError
+from vscbf_service.telemetry import Command, TelemetryPublisher
+from vscbf_service.telemetry.access import check_zenoh_config
+from vscbf_service.telemetry.certs import SERVICE_CN, common_name, init_certs
+
+WAIT_S = 10.0
+SETTLE_S = 0.5  # after the forgers' puts, before the subscriber's inbox is judged
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    directory = tmp_path_factory.mktemp("certs")
+    init_certs(directory, operators=("alice",), viewers=("bob", "eve"))
+    return directory
+
+
+def tls_telemetry(certs: Path, port: int, **overrides: Any) -> TelemetryConfig:
+    return TelemetryConfig(listen=(f"tls/127.0.0.1:{port}",), tls_root_ca=str(certs / "ca.pem"),
+                           tls_certificate=str(certs / "service.pem"),
+                           tls_private_key=str(certs / "service.key"), **overrides)
+
+
+@contextmanager
+def tls_service(certs: Path, port: int, **overrides: Any) -> Iterator[TelemetryPublisher]:
+    pub = TelemetryPublisher(tls_telemetry(certs, port, **overrides), config_snapshot={"x": 1}).start()
+    try:
+        assert pub.wait_ready(WAIT_S), pub.error
+        yield pub
+    finally:
+        assert pub.close(WAIT_S)
+
+
+def tls_peer(certs: Path, port: int, stem: str | None, *, zid: str | None = None,
+             mode: str = "client") -> zenoh.Session:
+    """A session connecting with ``stem``'s certificate (None: TLS without a client certificate).
+
+    A client, as the dashboards' configurations of ``vscbf certs init`` are: the service
+    routes for its clients, so a forger's puts would reach a dashboard through it.
+    """
+    tls: dict[str, Any] = {"root_ca_certificate": str(certs / "ca.pem"), "verify_name_on_connect": True}
+    if stem is not None:
+        tls.update(enable_mtls=True, connect_certificate=str(certs / f"{stem}.pem"),
+                   connect_private_key=str(certs / f"{stem}.key"))
+    conf: dict[str, Any] = {"mode": mode, "connect": {"endpoints": [f"tls/localhost:{port}"]},
+                            "listen": {"endpoints": []}, "scouting": {"multicast": {"enabled": False}},
+                            "transport": {"link": {"tls": tls}}}
+    if zid is not None:
+        conf["id"] = zid
+    return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+
+
+def _connected(session: zenoh.Session) -> bool:
+    return len(list(session.info.peers_zid())) + len(list(session.info.routers_zid())) > 0
+
+
+def _forge(session: zenoh.Session, tag: str) -> list[Any]:
+    """Everything a forger would try: state, events, a ghost robot, tokens, a fake queryable."""
+    session.put("vscbf/ur3/state", json.dumps({"schema": "vscbf.state/1", "forged": tag}))
+    session.put("vscbf/ur3/event", json.dumps({"schema": "vscbf.event/1", "kind": "forged", "forged": tag}))
+    session.put("vscbf/ghost/state", json.dumps({"schema": "vscbf.state/1", "forged": tag}))
+    return [session.liveliness().declare_token("vscbf/ghost/alive"),
+            session.liveliness().declare_token(f"vscbf/ur3/forged-{tag}"),
+            session.declare_queryable("vscbf/ur3/config", lambda q: q.reply("vscbf/ur3/config", tag))]
+
+
+def test_forged_publishers_are_denied_over_tls(certs):
+    """No certificate, a viewer's, an operator's, or the service's Zenoh ID: nothing forged arrives."""
+    port = free_port()
+    with tls_service(certs, port, commands_enabled=True, operator_identities=("operator-alice",)) as pub:
+        viewer = tls_peer(certs, port, "viewer-bob")
+        inbox = Inbox()
+        tokens: list[str] = []
+        sub = viewer.declare_subscriber("vscbf/**", inbox)
+        live = viewer.liveliness().declare_subscriber("vscbf/**", lambda s: tokens.append(str(s.key_expr)),
+                                                     history=True)
+        # Without a certificate, and with the service's own ID, no connection is made at all
+        # (a client's open fails; a peer's opens unconnected).
+        for stem, zid in ((None, None), ("viewer-eve", str(pub.zid))):
+            with pytest.raises(zenoh.ZError):
+                tls_peer(certs, port, stem, zid=zid).close()
+        forgers = {
+            "nocert": tls_peer(certs, port, None, mode="peer"),
+            "viewer": tls_peer(certs, port, "viewer-eve"),
+            "operator": tls_peer(certs, port, "operator-alice"),
+            "zid": tls_peer(certs, port, "viewer-eve", zid=str(pub.zid), mode="peer"),
+        }
+        held: list[Any] = []
+        try:
+            assert wait_for(lambda: _connected(viewer), WAIT_S)
+            assert wait_for(lambda: _connected(forgers["viewer"]) and _connected(forgers["operator"]), WAIT_S)
+            time.sleep(SETTLE_S)
+            assert not _connected(forgers["nocert"]) and not _connected(forgers["zid"])
+            for tag, session in forgers.items():
+                held += _forge(session, tag)
+            time.sleep(SETTLE_S)
+            # The real service's messages do arrive, on the same connection.
+            assert wait_for(lambda: pub.publish_state(make_step(), CTX) and inbox.count("vscbf/ur3/state") >= 3,
+                            WAIT_S)
+            pub.publish_event("real", "from the service")
+            assert wait_for(lambda: inbox.count("vscbf/ur3/event") >= 1, WAIT_S)
+            time.sleep(SETTLE_S)
+            payloads = [p for _, _, p, _ in inbox.samples]
+            assert not [p for p in payloads if b"forged" in p], payloads
+            assert not [k for k, _, _, _ in inbox.samples if k.startswith("vscbf/ghost")]
+            assert sorted(set(tokens)) == ["vscbf/ur3/alive"], tokens  # no ghost, no forged token
+            replies = query_json(viewer, "vscbf/ur3/config")  # only the service answers
+            assert list(replies) == ["vscbf/ur3/config"] and replies["vscbf/ur3/config"]["config"] == {"x": 1}
+        finally:
+            for entity in held:
+                entity.undeclare()
+            live.undeclare()
+            sub.undeclare()
+            for session in (*forgers.values(), viewer):
+                session.close()
+
+
+def test_an_operator_can_stop_pause_resume_and_start_and_a_viewer_cannot(certs):
+    port = free_port()
+    with tls_service(certs, port, commands_enabled=True, operator_identities=("operator-alice",)) as pub:
+        viewer = tls_peer(certs, port, "viewer-bob")
+        operator = tls_peer(certs, port, "operator-alice")
+        events = Inbox()
+        sub = viewer.declare_subscriber("vscbf/ur3/event", events)
+        try:
+            assert wait_for(lambda: _connected(viewer) and _connected(operator), WAIT_S)
+            for word in ("pause", "stop", "start"):
+                viewer.put("vscbf/ur3/cmd", json.dumps({"schema": "vscbf.cmd/1", "command": word,
+                                                        "sender": "operator-alice"}))  # a claim
+            time.sleep(SETTLE_S)
+            # A query on the viewer's connection is answered after its puts were processed.
+            status = query_json(viewer, "vscbf/ur3/status")["vscbf/ur3/status"]
+            assert status["telemetry"]["commands_received"] == 0
+            assert status["telemetry"]["commands_rejected"] == 0
+            assert pub.poll_command() is None and not pub.stop_requested
+
+            def send(word: str) -> None:
+                operator.put("vscbf/ur3/cmd", json.dumps({"schema": "vscbf.cmd/1", "command": word,
+                                                          "sender": "operator-alice"}))
+
+            send("pause")
+            assert wait_for(lambda: pub.counters.commands_received == 1, WAIT_S)
+            assert pub.poll_command() is Command.PAUSE
+            send("resume")
+            assert wait_for(lambda: pub.counters.commands_received == 2, WAIT_S)
+            assert pub.poll_command() is Command.RESUME
+            send("start")
+            assert wait_for(lambda: pub.counters.commands_received == 3, WAIT_S)
+            assert pub.poll_command() is Command.START
+            send("stop")
+            assert wait_for(lambda: pub.stop_requested, WAIT_S)
+            assert pub.poll_command() is Command.STOP
+            # Each accepted command is an event naming its sender.
+            assert wait_for(lambda: events.count("vscbf/ur3/event") >= 4, WAIT_S)
+            accepted = [json.loads(p) for _, _, p, _ in events.samples]
+            assert [e["data"]["command"] for e in accepted if e["kind"] == "command"] == \
+                ["pause", "resume", "start", "stop"]
+            assert all(e["data"]["sender"] == "operator-alice" for e in accepted if e["kind"] == "command")
+        finally:
+            sub.undeclare()
+            viewer.close()
+            operator.close()
+
+
+def test_refused_commands_are_one_event_a_second_with_a_count(certs):
+    port = free_port()
+    with tls_service(certs, port, commands_enabled=True, operator_identities=("operator-alice",)) as pub:
+        viewer = tls_peer(certs, port, "viewer-bob")
+        operator = tls_peer(certs, port, "operator-alice")
+        events = Inbox()
+        sub = viewer.declare_subscriber("vscbf/ur3/event", events)
+        try:
+            assert wait_for(lambda: _connected(viewer) and _connected(operator), WAIT_S)
+            t0 = time.monotonic()
+            for i in range(500):
+                operator.put("vscbf/ur3/cmd", f"launch-{i}")
+            assert wait_for(lambda: pub.counters.commands_rejected == 500, WAIT_S)
+            elapsed = time.monotonic() - t0
+            time.sleep(1.5)  # the last count goes out within a second
+            refused = [json.loads(p) for _, _, p, _ in events.samples]
+            refused = [e for e in refused if e["kind"] == "commands_refused"]
+            assert sum(e["data"]["count"] for e in refused) == 500
+            assert len(refused) <= elapsed + 3, (len(refused), elapsed)
+        finally:
+            sub.undeclare()
+            viewer.close()
+            operator.close()
+
+
+def test_the_config_reply_never_serves_the_operators_or_the_key_paths(certs):
+    port = free_port()
+    with tls_service(certs, port, commands_enabled=True, operator_identities=("operator-alice",)):
+        viewer = tls_peer(certs, port, "viewer-bob")
+        try:
+            assert wait_for(lambda: _connected(viewer), WAIT_S)
+            for leaf in ("config", "status"):
+                reply = query_json(viewer, f"vscbf/ur3/{leaf}")[f"vscbf/ur3/{leaf}"]
+                text = json.dumps(reply)
+                assert "operator-alice" not in text and str(certs) not in text, leaf
+                assert "allowed_command_peers" not in text
+            assert query_json(viewer, "vscbf/ur3/config")["vscbf/ur3/config"]["telemetry"]["commands_enabled"]
+        finally:
+            viewer.close()
+
+
+def test_forged_puts_are_denied_on_loopback_without_tls_and_commands_off():
+    port = free_port()
+    cfg = TelemetryConfig(listen=(f"tcp/127.0.0.1:{port}",))
+    pub = TelemetryPublisher(cfg).start()
+
+    def plain_peer() -> zenoh.Session:
+        return zenoh.open(zenoh.Config.from_json5(json.dumps({
+            "mode": "client", "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+            "scouting": {"multicast": {"enabled": False}}})))
+
+    try:
+        assert pub.wait_ready(WAIT_S), pub.error
+        dashboard, forger = plain_peer(), plain_peer()
+        inbox = Inbox()
+        sub = dashboard.declare_subscriber("vscbf/**", inbox)
+        try:
+            assert wait_for(lambda: _connected(dashboard) and _connected(forger), WAIT_S)
+            time.sleep(SETTLE_S)
+            for i in range(40):
+                forger.put("vscbf/ur3/event", json.dumps({"kind": "forged", "i": i}))
+                forger.put("vscbf/ghost/state", json.dumps({"forged": i}))
+            token = forger.liveliness().declare_token("vscbf/ghost/alive")
+            time.sleep(SETTLE_S)
+            assert wait_for(lambda: pub.publish_state(make_step(), CTX) and inbox.count("vscbf/ur3/state") >= 3,
+                            WAIT_S)
+            time.sleep(SETTLE_S)
+            assert not [p for _, _, p, _ in inbox.samples if b"forged" in p]
+            alive = [str(r.ok.key_expr) for r in dashboard.liveliness().get("vscbf/**", timeout=2.0) if r.ok]
+            assert alive == ["vscbf/ur3/alive"], alive
+            token.undeclare()
+        finally:
+            sub.undeclare()
+            dashboard.close()
+            forger.close()
+    finally:
+        assert pub.close(WAIT_S)
+
+
+# --------------------------------------------------------------------------- configuration
+
+
+@pytest.mark.parametrize("listen", ["tcp/0.0.0.0:7447", "tcp/192.0.2.10:7447", "tcp/[::]:7447",
+                                    "tls/0.0.0.0:7447", "udp/0.0.0.0:7447"])
+def test_listening_beyond_loopback_without_tls_is_refused(listen):
+    with pytest.raises(ConfigError) as info:
+        TelemetryConfig.from_mapping({"listen": [listen]}, file="site.toml")
+    assert info.value.key == "telemetry.listen" and "without TLS" in str(info.value)
+
+
+def test_loopback_and_tls_listeners_are_accepted(certs):
+    for listen in ("tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tcp/localhost:7447", "unixsock-stream//tmp/z.sock"):
+        TelemetryConfig(listen=(listen,))
+    cfg = TelemetryConfig.from_mapping({"listen": ["tls/0.0.0.0:7447"], "tls_root_ca": str(certs / "ca.pem"),
+                                        "tls_certificate": str(certs / "service.pem"),
+                                        "tls_private_key": str(certs / "service.key")})
+    check_zenoh_config(cfg)
+
+
+def test_zid_allow_lists_are_refused_and_commands_need_authentication(certs, tmp_path):
+    with pytest.raises(ConfigError) as info:
+        TelemetryConfig.from_mapping({"allowed_command_peers": ["a1b2"]}, file="x.toml")
+    assert info.value.key == "telemetry.allowed_command_peers" and "operator_identities" in str(info.value)
+    with pytest.raises(ConfigError) as info:
+        TelemetryConfig(commands_enabled=True, operator_identities=("operator-alice",))
+    assert info.value.key == "telemetry.commands_enabled"
+    with pytest.raises(ConfigError) as info:
+        TelemetryConfig(commands_enabled=True, listen=("tls/127.0.0.1:1",), tls_root_ca="a", tls_certificate="b",
+                        tls_private_key="c")
+    assert info.value.key == "telemetry.operator_identities"
+    with pytest.raises(ConfigError) as info:
+        TelemetryConfig(listen=("tls/127.0.0.1:1",), tls_root_ca="a")
+    assert info.value.key == "telemetry.tls_certificate"
+    # A Zenoh file that sets what the table owns is refused, not silently overridden.
+    wide = tmp_path / "wide.json5"
+    wide.write_text('{ listen: { endpoints: ["tcp/0.0.0.0:7447"] } }')
+    with pytest.raises(ConfigError) as info:
+        check_zenoh_config(TelemetryConfig(zenoh_config=str(wide)))
+    assert info.value.key == "telemetry.zenoh_config" and "listen/endpoints" in str(info.value)
+    # A file without authentication cannot carry commands.
+    plain = tmp_path / "plain.json5"
+    plain.write_text("{ transport: { link: { tx: { lease: 10000 } } } }")
+    with pytest.raises(ConfigError) as info:
+        check_zenoh_config(TelemetryConfig(zenoh_config=str(plain), commands_enabled=True,
+                                           operator_identities=("alice",)))
+    assert info.value.key == "telemetry.commands_enabled"
+    users = tmp_path / "users.txt"
+    users.write_text("alice:secret\n")
+    auth = tmp_path / "auth.json5"
+    auth.write_text(json.dumps({"transport": {"auth": {"usrpwd": {"dictionary_file": str(users)}}}}))
+    check_zenoh_config(TelemetryConfig(zenoh_config=str(auth), commands_enabled=True,
+                                       operator_identities=("alice",)))
+
+
+def test_the_robot_pc_configuration_ships_with_tls():
+    cfg = load_config(config_dir() / "ur3-d435i.toml").telemetry
+    assert cfg.listen and all(e.startswith("tls/") for e in cfg.listen)
+    assert cfg.tls and cfg.tls_certificate.endswith("service.pem")
+
+
+def test_a_non_loopback_listener_without_tls_exits_2_naming_the_key(tmp_path):
+    path = tmp_path / "site.toml"
+    path.write_text(f'extends = "{config_dir() / "sim.toml"}"\n[telemetry]\nlisten = ["tcp/0.0.0.0:7447"]\n')
+    out = subprocess.run([sys.executable, "-m", "vscbf_service.cli", "run", "--config", str(path), "--once"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert "telemetry.listen" in out.stderr and "site.toml" in out.stderr
+
+
+def test_certs_init_makes_a_ca_and_certificates_by_role(tmp_path):
+    from vscbf_service.cli.app import main
+
+    assert main(["certs", "init", str(tmp_path), "--operator", "alice", "--viewer", "bob",
+                 "--san", "192.0.2.10"]) == 0
+    assert common_name(tmp_path / "service.pem") == SERVICE_CN
+    assert common_name(tmp_path / "operator-alice.pem") == "operator-alice"
+    assert common_name(tmp_path / "viewer-bob.pem") == "viewer-bob"
+    assert (tmp_path / "ca.key").stat().st_mode & 0o077 == 0
+    assert (tmp_path / "operator-alice.key").stat().st_mode & 0o077 == 0
+    conf = zenoh.Config.from_file(str(tmp_path / "zenoh-viewer-bob.json5"))
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tls/192.0.2.10:7447"]
+    from cryptography import x509
+
+    cert = x509.load_pem_x509_certificate((tmp_path / "service.pem").read_bytes())
+    sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "192.0.2.10" in {str(ip) for ip in sans.get_values_for_type(x509.IPAddress)}
