@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 from browser import launch_browser, page_without_errors, screenshot_saver, text_of
 from service_process import free_port, wait_for
+from zenoh_tls import OPERATOR, dashboard_zenoh_file, shared_certs, tls_telemetry
 
 from vscbf_service.control.core import ControlStep
 from vscbf_service.control.estimator import EstimatorStatus
@@ -100,9 +101,13 @@ class LiveRobot:
     def __init__(self, robot: str = "ur3", *, rate_hz: float = 100.0, task_state: str = "servo",
                  commands: bool = False, port: int | None = None):
         self.port = port or free_port()
-        cfg = TelemetryConfig(robot=robot, listen=(f"tcp/127.0.0.1:{self.port}",), commands_enabled=commands,
-                              allowed_command_peers=(DASHBOARD_ZID,) if commands else ())
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        if commands:  # commands need authenticated operators: mutual TLS
+            cfg = tls_telemetry(shared_certs(), self.port, robot=robot, commands_enabled=True,
+                                operator_identities=(OPERATOR,))
+            self.endpoint = f"tls/localhost:{self.port}"
+        else:
+            cfg = TelemetryConfig(robot=robot, listen=(f"tcp/127.0.0.1:{self.port}",))
+            self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.pub = TelemetryPublisher(cfg, config_snapshot={"robot": robot})
         self.period_s = 1.0 / rate_hz
         self.task_state = task_state
@@ -150,6 +155,8 @@ class LiveRobot:
 
 @contextmanager
 def dashboard(*endpoints: str, **overrides: Any) -> Iterator[Dashboard]:
+    if any(e.startswith("tls/") for e in endpoints) and "zenoh_config_file" not in overrides:
+        overrides["zenoh_config_file"] = dashboard_zenoh_file(shared_certs(), OPERATOR)
     cfg = DashboardConfig(connect=tuple(endpoints), port=0, **overrides)
     dash = Dashboard(cfg).start()
     try:
@@ -350,7 +357,7 @@ def test_fleet_memory_is_bounded_over_hours():
     assert len(fleet.names()) == 3  # the robot silent longest is forgotten
 
 
-def test_commands_are_refused_unless_the_service_enables_them_for_this_zid():
+def test_commands_are_refused_unless_the_service_enables_them():
     fleet = Fleet(clock=FakeClock())
     fleet.add("ur3")
     with pytest.raises(CommandRefusedError, match="no status reply"):
@@ -363,14 +370,14 @@ def test_commands_are_refused_unless_the_service_enables_them_for_this_zid():
     assert isinstance(refused.value, VscbfError)
     fleet.on_status("ur3", json.dumps({**status, "commands_enabled": True}).encode())
     assert fleet.check_command("ur3", "stop", DASHBOARD_ZID).value == "stop"
-    config = {"schema": "vscbf.config/1", "robot": "ur3", "telemetry": {"allowed_command_peers": ["a1b2"]}}
+    # Who may command is the service's access control's (operator identities, never served).
+    config = {"schema": "vscbf.config/1", "robot": "ur3", "telemetry": {"commands_enabled": True}}
     fleet.on_config("ur3", json.dumps(config).encode())
-    with pytest.raises(CommandRefusedError, match="d45b0a1d is not in the service's"):
-        fleet.check_command("ur3", "pause", DASHBOARD_ZID)
+    assert not fleet.needs_config("ur3")
     assert fleet.check_command("ur3", "pause", "a1b2").value == "pause"
     with pytest.raises(CommandRefusedError, match="read-only"):
         fleet.check_command("ur3", "stop", "a1b2", read_only=True)
-    with pytest.raises(CommandRefusedError, match="unknown command; known: pause, resume, stop"):
+    with pytest.raises(CommandRefusedError, match="unknown command; known: pause, resume, stop, start"):
         fleet.check_command("ur3", "halt", "a1b2")
     with pytest.raises(UnknownRobotError):
         fleet.check_command("ur9", "stop", "a1b2")
@@ -494,18 +501,17 @@ def test_command_reaches_the_service_through_its_access_control():
         assert wait_for(lambda: any(e["kind"] == "command" for e in poll(dash, "ur3")["robot"]["events"]))
 
 
-def test_a_dashboard_with_another_zid_is_refused_and_the_acl_would_drop_it_anyway():
-    with LiveRobot("ur3", commands=True) as robot, dashboard(robot.endpoint, zid="abc123") as dash:
-        # both replies in: the config (its allowed peers) and the status (commands enabled)
-        assert wait_for(lambda: "ur3" in dash.fleet.names() and dash.fleet.needs_config("ur3") is False
-                        and "no status reply" not in dash.fleet.commands("ur3", dash.link.zid).reason)
-        reason = dash.fleet.commands("ur3", dash.link.zid).reason
-        assert "abc123 is not in the service's telemetry.allowed_command_peers (d45b0a1d)" in reason
-        assert http(dash.url + "api/command", {"robot": "ur3", "command": "stop"})[0] == 409
-        from vscbf_service.telemetry import Command
-
-        dash.link.send_command("ur3", Command.STOP)  # straight onto Zenoh, past the dashboard's check
-        time.sleep(0.3)
+def test_a_viewer_dashboard_cannot_command_even_with_the_operators_zid_and_name():
+    certs = shared_certs()
+    viewer = dashboard_zenoh_file(certs, "viewer-bob")
+    with LiveRobot("ur3", commands=True) as robot, \
+            dashboard(robot.endpoint, zid=DASHBOARD_ZID, zenoh_config_file=viewer) as dash:
+        assert dash.link._identity == "viewer-bob"
+        assert wait_for(lambda: "ur3" in dash.fleet.names() and dash.fleet.commands("ur3", dash.link.zid).enabled)
+        dash.link._identity = OPERATOR  # a claim in the payload admits nothing: the certificate does
+        status, _, _ = http(dash.url + "api/command", {"robot": "ur3", "command": "stop"})
+        assert status == 202  # sent, and dropped by the service's access control
+        time.sleep(0.5)
         assert robot.pub.counters.commands_received == 0 and not robot.pub.stop_requested
 
 
@@ -519,7 +525,7 @@ def test_a_client_waits_for_a_late_robot_and_finds_one_with_access_control_by_na
         assert wait_for(lambda: dash.link.status().attempts >= 2, 5.0)
         assert dash.link.status().state == "connecting" and dash.link.zid is None
         assert poll(dash)["robots"][0]["robot"] == "ur3"
-        with LiveRobot("ur3", commands=True, port=port):
+        with LiveRobot("ur3", port=port):  # access control on (it always is)
             # Access control admits only vscbf/ur3/**: the client sees it because it is named.
             assert wait_for(lambda: poll(dash, "ur3")["robot"]["age_s"] is not None)
             assert wait_for(lambda: poll(dash, "ur3")["robot"]["alive"] is True)
@@ -673,3 +679,23 @@ def test_the_stop_button_stops_the_robot(browser, page, shots):
         page.wait_for_function(
             "document.getElementById('cmd-result').textContent.includes('sent stop to ur3')", timeout=5000)
         shots(page, "stopped")
+
+
+def test_an_explicit_mode_never_makes_the_dashboard_listen_where_the_file_does_not(tmp_path):
+    from vscbf_service.cli import build_parser
+    from vscbf_service.dashboard.cli import config_from_args
+
+    conf = tmp_path / "z.json5"
+    conf.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7448"] } }')
+    args = build_parser().parse_args(["dashboard", "--zenoh-config", str(conf)])
+    cfg = config_from_args(args)
+    assert cfg.mode is None and json.loads(cfg.zenoh_config().get_json("mode")) == "client"  # the file's
+    for mode in ("peer", "client"):
+        args = build_parser().parse_args(["dashboard", "--zenoh-config", str(conf), "--mode", mode])
+        zconf = config_from_args(args).zenoh_config()
+        assert json.loads(zconf.get_json("mode")) == mode
+        # Zenoh's default for a peer is every interface (tcp/[::]:0): never taken silently.
+        assert json.loads(zconf.get_json("listen/endpoints")) == []
+    args = build_parser().parse_args(["dashboard", "--zenoh-config", str(conf), "--mode", "peer",
+                                      "--listen", "tcp/127.0.0.1:7450"])
+    assert json.loads(config_from_args(args).zenoh_config().get_json("listen/endpoints")) == ["tcp/127.0.0.1:7450"]

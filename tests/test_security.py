@@ -20,13 +20,14 @@ import pytest
 import zenoh
 from service_process import free_port, wait_for
 from test_telemetry import CTX, Inbox, make_step, query_json
+from zenoh_tls import make_certs, tls_session, tls_telemetry
 
 from vscbf_service.config import config_dir, load_config
 from vscbf_service.config.telemetry import TelemetryConfig
 from vscbf_service.errors import ConfigError
 from vscbf_service.telemetry import Command, TelemetryPublisher
 from vscbf_service.telemetry.access import check_zenoh_config
-from vscbf_service.telemetry.certs import SERVICE_CN, common_name, init_certs
+from vscbf_service.telemetry.certs import SERVICE_CN, common_name
 
 WAIT_S = 10.0
 SETTLE_S = 0.5  # after the forgers' puts, before the subscriber's inbox is judged
@@ -34,15 +35,7 @@ SETTLE_S = 0.5  # after the forgers' puts, before the subscriber's inbox is judg
 
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    directory = tmp_path_factory.mktemp("certs")
-    init_certs(directory, operators=("alice",), viewers=("bob", "eve"))
-    return directory
-
-
-def tls_telemetry(certs: Path, port: int, **overrides: Any) -> TelemetryConfig:
-    return TelemetryConfig(listen=(f"tls/127.0.0.1:{port}",), tls_root_ca=str(certs / "ca.pem"),
-                           tls_certificate=str(certs / "service.pem"),
-                           tls_private_key=str(certs / "service.key"), **overrides)
+    return make_certs(tmp_path_factory.mktemp("certs"))
 
 
 @contextmanager
@@ -55,23 +48,9 @@ def tls_service(certs: Path, port: int, **overrides: Any) -> Iterator[TelemetryP
         assert pub.close(WAIT_S)
 
 
-def tls_peer(certs: Path, port: int, stem: str | None, *, zid: str | None = None,
-             mode: str = "client") -> zenoh.Session:
-    """A session connecting with ``stem``'s certificate (None: TLS without a client certificate).
-
-    A client, as the dashboards' configurations of ``vscbf certs init`` are: the service
-    routes for its clients, so a forger's puts would reach a dashboard through it.
-    """
-    tls: dict[str, Any] = {"root_ca_certificate": str(certs / "ca.pem"), "verify_name_on_connect": True}
-    if stem is not None:
-        tls.update(enable_mtls=True, connect_certificate=str(certs / f"{stem}.pem"),
-                   connect_private_key=str(certs / f"{stem}.key"))
-    conf: dict[str, Any] = {"mode": mode, "connect": {"endpoints": [f"tls/localhost:{port}"]},
-                            "listen": {"endpoints": []}, "scouting": {"multicast": {"enabled": False}},
-                            "transport": {"link": {"tls": tls}}}
-    if zid is not None:
-        conf["id"] = zid
-    return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+# A client, as the dashboards' configurations of ``vscbf certs init`` are: the service
+# routes for its clients, so a forger's puts would reach a dashboard through it.
+tls_peer = tls_session
 
 
 def _connected(session: zenoh.Session) -> bool:

@@ -10,7 +10,7 @@ import textwrap
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import closing, contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import zenoh
 from service_process import free_port, wait_for
+from zenoh_tls import OPERATOR, make_certs, tls_session, tls_telemetry
 
 from vscbf_service.control.core import ControlStep
 from vscbf_service.control.estimator import EstimatorStatus
@@ -252,23 +253,28 @@ def test_config_defaults():
     cfg = TelemetryConfig()
     assert (cfg.robot, cfg.mode, cfg.listen, cfg.connect) == ("ur3", "peer", ("tcp/127.0.0.1:7447",), ())
     assert cfg.multicast_scouting is False and cfg.image_max_hz == 5.0
-    assert cfg.commands_enabled is False and cfg.allowed_command_peers == ()
+    assert cfg.commands_enabled is False and cfg.operator_identities == ()
     assert cfg.key("state") == "vscbf/ur3/state"
     conf = zenoh_config_dict(cfg)
     assert conf == {
         "mode": "peer",
         "listen": {"endpoints": ["tcp/127.0.0.1:7447"]},
         "connect": {"endpoints": []},
-        "scouting": {"multicast": {"enabled": False}},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "access_control": access_control(cfg),
     }
-    assert access_control(cfg) is None
+    # Access control is on with commands off too: nobody but the service puts.
+    acl = access_control(cfg)
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    assert not [r for r in acl["rules"] if "put" in r["messages"] and "ingress" in r["flows"]]
     zenoh_config(cfg)  # zenoh accepts it
 
 
 def test_config_from_mapping():
     cfg = TelemetryConfig.from_mapping({
         "robot": "ur3-lab", "listen": ["tcp/127.0.0.1:7500"], "connect": ["tcp/127.0.0.1:7501"],
-        "image_max_hz": 2, "commands_enabled": True, "allowed_command_peers": ["a1b2"],
+        "image_max_hz": 2, "commands_enabled": True, "operator_identities": ["operator-a"],
+        "zenoh_config": "/etc/vscbf/zenoh.json5",
     })
     assert cfg.robot == "ur3-lab" and cfg.listen == ("tcp/127.0.0.1:7500",) and cfg.image_max_hz == 2.0
     assert cfg == TelemetryConfig.from_mapping(cfg.as_dict())
@@ -283,11 +289,15 @@ def test_config_from_a_toml_table():
         listen = ["tcp/127.0.0.1:7447"]
         connect = []
         commands_enabled = true
-        allowed_command_peers = ["d45b0a1d"]
+        operator_identities = ["operator-alice"]
+        zenoh_config = "zenoh.json5"
     """))
-    cfg = TelemetryConfig.from_mapping(doc["telemetry"], file="service.toml")
-    assert cfg.commands_enabled and cfg.allowed_command_peers == ("d45b0a1d",)
-    assert zenoh_config_dict(cfg)["access_control"]["subjects"][1]["zids"] == ["d45b0a1d"]
+    cfg = TelemetryConfig.from_mapping(doc["telemetry"], file="/etc/vscbf/service.toml")
+    assert cfg.commands_enabled and cfg.operator_identities == ("operator-alice",)
+    assert cfg.zenoh_config == "/etc/vscbf/zenoh.json5"  # relative to the file
+    subjects = zenoh_config_dict(cfg)["access_control"]["subjects"]
+    assert {"id": "vscbf-operators-tls", "cert_common_names": ["operator-alice"]} in subjects
+    assert {"id": "vscbf-operators-usrpwd", "usernames": ["operator-alice"]} in subjects
 
 
 @pytest.mark.parametrize(
@@ -307,9 +317,10 @@ def test_config_from_a_toml_table():
         ({"queue_size": 2.5}, "telemetry.queue_size", "integer"),
         ({"overflow": "block"}, "telemetry.overflow", "drop_oldest"),
         ({"multicast_scouting": "no"}, "telemetry.multicast_scouting", "true or false"),
-        ({"commands_enabled": True}, "telemetry.allowed_command_peers", "Zenoh IDs"),
-        ({"allowed_command_peers": ["0abc"]}, "telemetry.allowed_command_peers", "leading 0"),
-        ({"allowed_command_peers": ["dashboard"]}, "telemetry.allowed_command_peers", "hex"),
+        ({"commands_enabled": True}, "telemetry.operator_identities", "identities"),
+        ({"allowed_command_peers": ["a1b2"]}, "telemetry.allowed_command_peers", "not identities"),
+        ({"operator_identities": ["a b"]}, "telemetry.operator_identities", "common name"),
+        ({"operator_identities": ["*"]}, "telemetry.operator_identities", "common name"),
         ({"listn": []}, "telemetry.listn", "known: robot, mode, listen"),
     ],
 )
@@ -326,8 +337,12 @@ def test_config_constructor_validates():
         TelemetryConfig(queue_size=0)
 
 
-def test_access_control_admits_commands_only_from_the_allowed_zids():
-    cfg = TelemetryConfig(commands_enabled=True, allowed_command_peers=("a1", "b2"))
+def test_access_control_admits_commands_only_from_the_operators(tmp_path):
+    users = tmp_path / "users.txt"
+    users.write_text("op-b:secret\n")
+    (tmp_path / "zenoh.json5").write_text(json.dumps({"transport": {"auth": {"usrpwd": {"dictionary_file": str(users)}}}}))
+    cfg = TelemetryConfig(commands_enabled=True, operator_identities=("operator-a", "op-b"),
+                          zenoh_config=str(tmp_path / "zenoh.json5"))
     acl = zenoh_config_dict(cfg)["access_control"]
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     rules = {r["id"]: r for r in acl["rules"]}
@@ -337,9 +352,12 @@ def test_access_control_admits_commands_only_from_the_allowed_zids():
     assert "put" not in rules["vscbf-monitor-ingress"]["messages"]
     assert rules["vscbf-egress"]["flows"] == ["egress"]
     subjects = {s["id"]: s for s in acl["subjects"]}
-    assert subjects["vscbf-command-peers"]["zids"] == ["a1", "b2"]
-    policy = next(p for p in acl["policies"] if "vscbf-command-ingress" in p["rules"])
-    assert policy["subjects"] == ["vscbf-command-peers"]
+    assert subjects["vscbf-operators-tls"] == {"id": "vscbf-operators-tls",
+                                               "cert_common_names": ["operator-a", "op-b"]}
+    assert subjects["vscbf-operators-usrpwd"]["usernames"] == ["operator-a", "op-b"]
+    assert not [s for s in acl["subjects"] if "zids" in s]
+    policies = {p["id"]: p for p in acl["policies"]}
+    assert policies["vscbf-commands"]["subjects"] == ["vscbf-operators-tls", "vscbf-operators-usrpwd"]
     zenoh_config(cfg)  # zenoh 1.x accepts the section
 
 
@@ -585,43 +603,48 @@ def test_commands_are_off_by_default(port):
             cmd.undeclare()
 
 
-def test_commands_when_enabled_stop_wins_and_other_peers_are_refused(port):
-    allowed, other = "a1b2c3", "d4e5f6"
-    with publisher(port, commands_enabled=True, allowed_command_peers=(allowed,)) as pub:
+def test_commands_when_enabled_stop_wins_and_other_peers_are_refused(port, tmp_path):
+    certs = make_certs(tmp_path)
+    cfg = tls_telemetry(certs, port, commands_enabled=True, operator_identities=(OPERATOR,))
+    pub = TelemetryPublisher(cfg).start()
+    try:
+        assert pub.wait_ready(WAIT_S), pub.error
         assert zenoh_config_dict(pub.cfg)["access_control"]["enabled"]
-        # A peer that is not allowed: its puts are refused by Zenoh access control.
-        with monitor(port, zid=other) as intruder:
-            cmd = intruder.declare_publisher("vscbf/ur3/cmd")
-            try:
-                assert wait_for(lambda: cmd.matching_status.matching)  # the subscriber is visible to it
-                cmd.put("stop")
-                counters = _cmd_counters(intruder)  # monitors may still query
-                assert counters["commands_received"] == 0 and counters["commands_rejected"] == 0
-            finally:
-                cmd.undeclare()
+        # A viewer's certificate: its puts are refused by Zenoh access control.
+        intruder = tls_session(certs, port, "viewer-eve")
+        cmd = intruder.declare_publisher("vscbf/ur3/cmd")
+        try:
+            cmd.put("stop")
+            counters = _cmd_counters(intruder)  # monitors may still query
+            assert counters["commands_received"] == 0 and counters["commands_rejected"] == 0
+        finally:
+            cmd.undeclare()
+            intruder.close()
         assert pub.poll_command() is None and not pub.stop_requested
 
-        with monitor(port, zid=allowed) as operator:
-            assert str(operator.info.zid()) == allowed
-            cmd = operator.declare_publisher("vscbf/ur3/cmd")
-            try:
-                assert wait_for(lambda: cmd.matching_status.matching)
-                cmd.put("pause")
-                cmd.put('{"schema": "vscbf.cmd/1", "command": "resume"}')
-                assert wait_for(lambda: pub.counters.commands_received == 2)
-                assert pub.poll_command() is Command.RESUME
-                assert pub.poll_command() is None
-                cmd.put("pause")
-                cmd.put("stop")
-                cmd.put("resume")
-                cmd.put("launch")
-                assert wait_for(lambda: command_counts(pub) == (5, 1))
-                assert pub.poll_command() is Command.STOP
-                cmd.put("resume")
-                assert wait_for(lambda: pub.counters.commands_received == 6)
-                assert pub.poll_command() is Command.STOP and pub.stop_requested
-            finally:
-                cmd.undeclare()
+        operator = tls_session(certs, port, OPERATOR)
+        cmd = operator.declare_publisher("vscbf/ur3/cmd")
+        try:
+            assert wait_for(lambda: cmd.matching_status.matching)
+            cmd.put("pause")
+            cmd.put('{"schema": "vscbf.cmd/1", "command": "resume"}')
+            assert wait_for(lambda: pub.counters.commands_received == 2)
+            assert pub.poll_command() is Command.RESUME
+            assert pub.poll_command() is None
+            cmd.put("pause")
+            cmd.put("stop")
+            cmd.put("resume")
+            cmd.put("launch")
+            assert wait_for(lambda: command_counts(pub) == (5, 1))
+            assert pub.poll_command() is Command.STOP
+            cmd.put("resume")
+            assert wait_for(lambda: pub.counters.commands_received == 6)
+            assert pub.poll_command() is Command.STOP and pub.stop_requested
+        finally:
+            cmd.undeclare()
+            operator.close()
+    finally:
+        assert pub.close(WAIT_S)
 
 
 # --------------------------------------------------------------------------- failures, exit
@@ -656,13 +679,17 @@ def test_close_is_idempotent_and_publishing_after_close_drops(port):
     assert never_started.start() is never_started and never_started.pending == 0  # no restart
 
 
-def test_interpreter_exits_with_an_open_publisher_and_a_connected_monitor(port):
+def test_interpreter_exits_with_an_open_publisher_and_a_connected_monitor(port, tmp_path):
+    make_certs(tmp_path)
     # The child never calls close(); a monitor (here) is subscribed and sends a command.
     code = textwrap.dedent(f"""
         import sys, time
         from vscbf_service.telemetry import TelemetryConfig, TelemetryPublisher
-        pub = TelemetryPublisher(TelemetryConfig(listen=("tcp/127.0.0.1:{port}",),
-                                 commands_enabled=True, allowed_command_peers=("abc",))).start()
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from pathlib import Path
+        from zenoh_tls import OPERATOR, tls_telemetry
+        pub = TelemetryPublisher(tls_telemetry(Path({str(tmp_path)!r}), {port},
+                                 commands_enabled=True, operator_identities=(OPERATOR,))).start()
         assert pub.wait_ready(10), pub.error
         print("ready", flush=True)
         deadline = time.monotonic() + 10
@@ -676,7 +703,7 @@ def test_interpreter_exits_with_an_open_publisher_and_a_connected_monitor(port):
     try:
         assert child.stdout is not None
         assert child.stdout.readline().strip() == "ready"
-        with monitor(port, zid="abc") as mon:
+        with closing(tls_session(tmp_path, port, OPERATOR)) as mon:
             inbox = Inbox()
             sub = mon.declare_subscriber("vscbf/ur3/**", inbox)
             cmd = mon.declare_publisher("vscbf/ur3/cmd")

@@ -33,17 +33,21 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                    help="HTTP port of the page (0: a free one; default 8080)")
     p.add_argument("--host", default="127.0.0.1",
                    help="address the page is served on (default 127.0.0.1; keep it local)")
-    p.add_argument("--mode", choices=("client", "peer"), default="peer",
-                   help="Zenoh mode of the dashboard's session (default peer: it also discovers robots "
-                        "whose access control is on; a client needs --robot for those)")
+    p.add_argument("--mode", choices=("client", "peer"), default=None,
+                   help="Zenoh mode of the dashboard's session (default: the --zenoh-config file's, "
+                        "else peer: it also discovers robots; a client needs --robot for those). "
+                        "It never makes the dashboard listen: only --listen or the file's "
+                        "listen/endpoints do")
     p.add_argument("--robot", action="append", default=[], metavar="NAME",
                    help="a robot to watch from the start, besides those discovered (repeatable)")
     p.add_argument("--listen", action="append", metavar="ENDPOINT", default=[],
                    help="Zenoh endpoint to listen on (peer mode; repeatable)")
-    p.add_argument("--zid", help="this dashboard's Zenoh ID (lowercase hex), as listed in the service's "
-                                 "telemetry.allowed_command_peers; default: a random one")
+    p.add_argument("--zid", help="this dashboard's Zenoh ID (lowercase hex; default: a random one). "
+                                 "Not an identity: commands are admitted by the certificate's common "
+                                 "name or the user name in --zenoh-config")
     p.add_argument("--zenoh-config", type=Path, metavar="FILE",
-                   help="a Zenoh json5 config to start from (e.g. deploy/zenoh-dashboard.json5); "
+                   help="a Zenoh json5 config to start from (e.g. zenoh-operator-NAME.json5 of "
+                        "vscbf certs init, with the certificate that identifies this dashboard); "
                         "--connect, --mode, --listen and --zid override it")
     p.add_argument("--read-only", action="store_true", help="never send commands")
     p.add_argument("--stale-after", type=float, default=0.5, metavar="SECONDS",
@@ -64,7 +68,8 @@ def config_from_args(args: argparse.Namespace) -> DashboardConfig:
         raise ConfigError(str(error), key="dashboard") from error
     return DashboardConfig(
         connect=tuple(args.connect) if args.connect else None,
-        listen=tuple(args.listen), mode=args.mode, robots=tuple(args.robot), zid=args.zid,
+        listen=tuple(args.listen), robots=tuple(args.robot), zid=args.zid,
+        mode=args.mode if args.mode is not None else (None if args.zenoh_config else "peer"),
         zenoh_config_file=args.zenoh_config,
         host=args.host, port=args.port, read_only=args.read_only, limits=limits,
     )
@@ -86,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         dashboard.start()
-        print(f"vscbf dashboard: {dashboard.url} (Zenoh {dashboard.config.mode}, "
+        print(f"vscbf dashboard: {dashboard.url} (Zenoh {dashboard.config.mode or 'mode of the file'}, "
               f"{', '.join(dashboard.config.endpoints) or 'endpoints of ' + str(args.zenoh_config)})",
               flush=True)
         if dashboard.link.wait_open(5.0):

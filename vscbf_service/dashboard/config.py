@@ -37,8 +37,8 @@ class DashboardConfig:
     listen: tuple[str, ...] = ()
     #: Zenoh mode of the dashboard's session. A peer also discovers robots whose access
     #: control is on (their liveliness tokens reach peers); a client finds those only
-    #: when they are named in ``robots``
-    mode: Literal["client", "peer"] = "peer"
+    #: when they are named in ``robots``. None: the file's (``zenoh_config_file``)
+    mode: Literal["client", "peer"] | None = "peer"
     #: robots to watch from the start, besides those discovered (vscbf/<robot>/...)
     robots: tuple[str, ...] = ()
     #: the session's Zenoh ID (lowercase hex); None: random. Not an identity: commands are
@@ -71,7 +71,7 @@ class DashboardConfig:
             if not valid_robot_name(robot):
                 raise ConfigError(f"a robot name is one key-expression chunk (letters, digits, _ . -), "
                                   f"got {robot!r}", key="dashboard.robots")
-        if self.mode not in ("client", "peer"):
+        if self.mode not in ("client", "peer", None):
             raise ConfigError(f"must be client or peer, got {self.mode!r}", key="dashboard.mode")
         if self.mode == "client" and self.listen:
             raise ConfigError("a client does not listen; use mode peer", key="dashboard.listen")
@@ -99,7 +99,7 @@ class DashboardConfig:
 
     def zenoh_overrides(self) -> dict[str, Any]:
         """The Zenoh config paths this configuration sets, over the file's (json5 values)."""
-        out: dict[str, Any] = {"mode": self.mode}
+        out: dict[str, Any] = {} if self.mode is None else {"mode": self.mode}
         if self.connect is not None or self.zenoh_config_file is None:
             out["connect/endpoints"] = list(self.endpoints)
         if self.zenoh_config_file is None:
@@ -116,7 +116,12 @@ class DashboardConfig:
         return out
 
     def zenoh_config(self) -> zenoh.Config:
-        """The dashboard session's :class:`zenoh.Config` (``ConfigError`` if it cannot be built)."""
+        """The dashboard session's :class:`zenoh.Config` (``ConfigError`` if it cannot be built).
+
+        The dashboard listens only where it is told (``listen``, or the file's
+        ``listen/endpoints``): a file without them, in peer mode, gets none, not Zenoh's
+        default of every interface.
+        """
         import zenoh
 
         try:
@@ -124,6 +129,11 @@ class DashboardConfig:
                     else zenoh.Config())
             for path, value in self.zenoh_overrides().items():
                 conf.insert_json5(path, json.dumps(value))
+            if self.mode is None and json.loads(conf.get_json("mode")) == "client":
+                conf.insert_json5("connect/timeout_ms", json.dumps(round(self.open_timeout_s * 1000)))
+                conf.insert_json5("connect/exit_on_failure", "true")
+            if not self.listen and not isinstance(json.loads(conf.get_json("listen/endpoints")), list):
+                conf.insert_json5("listen/endpoints", "[]")  # Zenoh's per-mode default: every interface
         except Exception as error:  # zenoh's own error type
             raise ConfigError(f"cannot build the Zenoh config: {error}",
                               file=self.zenoh_config_file, key="dashboard") from error
