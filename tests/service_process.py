@@ -68,11 +68,18 @@ def _toml_value(value: Any) -> str:
 class SimConfig:
     """A config file extending config/sim.toml on free ports; ``sections`` add or override keys."""
 
-    def __init__(self, directory: Path, robot: str, sections: Mapping[str, Mapping[str, Any]] | None = None):
+    def __init__(self, directory: Path, robot: str, sections: Mapping[str, Mapping[str, Any]] | None = None,
+                 *, tls: Path | None = None):
         self.rtde_port, self.secondary_port, self.dashboard_port, self.zenoh_port = (
             free_port(), free_port(), free_port(), free_port())
         self.robot = robot
         self.endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
+        telemetry: dict[str, Any] = {"robot": robot, "listen": [self.endpoint]}
+        if tls is not None:  # mutual TLS with the certificates of ``vscbf certs init`` in ``tls``
+            self.endpoint = f"tls/localhost:{self.zenoh_port}"
+            telemetry.update(listen=[f"tls/127.0.0.1:{self.zenoh_port}"], tls_root_ca=str(tls / "ca.pem"),
+                             tls_certificate=str(tls / "service.pem"),
+                             tls_private_key=str(tls / "service.key"))
         tables: dict[str, dict[str, Any]] = {
             # The test machine is shared and loaded: the mock robot's process is sometimes
             # late by 250 ms or more, and a test may freeze the service for a second. A
@@ -82,7 +89,7 @@ class SimConfig:
             "rtde": {"rtde_port": self.rtde_port, "secondary_port": self.secondary_port,
                      "dashboard_port": self.dashboard_port, "stall_margin_s": 3.0},
             "service": {"program_restarts": 20},
-            "telemetry": {"robot": robot, "listen": [self.endpoint]},
+            "telemetry": telemetry,
         }
         for name, keys in (sections or {}).items():
             tables.setdefault(name, {}).update(keys)

@@ -507,7 +507,8 @@ def test_a_viewer_dashboard_cannot_command_even_with_the_operators_zid_and_name(
     with LiveRobot("ur3", commands=True) as robot, \
             dashboard(robot.endpoint, zid=DASHBOARD_ZID, zenoh_config_file=viewer) as dash:
         assert dash.link._identity == "viewer-bob"
-        assert wait_for(lambda: "ur3" in dash.fleet.names() and dash.fleet.commands("ur3", dash.link.zid).enabled)
+        assert wait_for(lambda: "ur3" in dash.fleet.names()
+                        and dash.fleet.commands("ur3", dash.link.zid).enabled)
         dash.link._identity = OPERATOR  # a claim in the payload admits nothing: the certificate does
         status, _, _ = http(dash.url + "api/command", {"robot": "ur3", "command": "stop"})
         assert status == 202  # sent, and dropped by the service's access control
@@ -698,4 +699,5 @@ def test_an_explicit_mode_never_makes_the_dashboard_listen_where_the_file_does_n
         assert json.loads(zconf.get_json("listen/endpoints")) == []
     args = build_parser().parse_args(["dashboard", "--zenoh-config", str(conf), "--mode", "peer",
                                       "--listen", "tcp/127.0.0.1:7450"])
-    assert json.loads(config_from_args(args).zenoh_config().get_json("listen/endpoints")) == ["tcp/127.0.0.1:7450"]
+    listen = json.loads(config_from_args(args).zenoh_config().get_json("listen/endpoints"))
+    assert listen == ["tcp/127.0.0.1:7450"]

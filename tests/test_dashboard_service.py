@@ -39,6 +39,7 @@ from typing import Any
 import pytest
 from browser import CHROMIUM, launch_browser, page_without_errors, screenshot_saver, text_of
 from service_process import ROOT, VSCBF, ServiceProcess, SimConfig, listening, unique_name, wait_for
+from zenoh_tls import OPERATOR, dashboard_zenoh_file, shared_certs
 
 from drivers.rtde import protocol
 from drivers.rtde.protocol import PacketReader, PacketType, Recipe
@@ -158,7 +159,8 @@ class Dashboard:
 
 def _start_dashboard(endpoint: str, log: Path) -> Dashboard:
     proc = subprocess.Popen(
-        [str(VSCBF), "dashboard", "--connect", endpoint, "--port", "0", "--zid", DASHBOARD_ZID],
+        [str(VSCBF), "dashboard", "--connect", endpoint, "--port", "0", "--zid", DASHBOARD_ZID,
+         "--zenoh-config", str(dashboard_zenoh_file(shared_certs(), OPERATOR)), "--mode", "peer"],
         cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=open(log, "wb"),  # noqa: SIM115
         start_new_session=True)
     assert proc.stdout is not None
@@ -202,8 +204,8 @@ class Stack:
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     tmp = tmp_path_factory.mktemp("dashboard-service")
     config = SimConfig(tmp, unique_name("dash"), {
-        "telemetry": {"commands_enabled": True, "allowed_command_peers": [DASHBOARD_ZID]},
-    })
+        "telemetry": {"commands_enabled": True, "operator_identities": [OPERATOR]},
+    }, tls=shared_certs())
     mock = _start_group([
         str(VSCBF), "mock-robot", "--host", "127.0.0.1", "--rtde-port", str(config.rtde_port),
         "--secondary-port", str(config.secondary_port), "--dashboard-port", str(config.dashboard_port),

@@ -98,7 +98,8 @@ def test_forged_publishers_are_denied_over_tls(certs):
                 held += _forge(session, tag)
             time.sleep(SETTLE_S)
             # The real service's messages do arrive, on the same connection.
-            assert wait_for(lambda: pub.publish_state(make_step(), CTX) and inbox.count("vscbf/ur3/state") >= 3,
+            assert wait_for(lambda: pub.publish_state(make_step(), CTX)
+                            and inbox.count("vscbf/ur3/state") >= 3,
                             WAIT_S)
             pub.publish_event("real", "from the service")
             assert wait_for(lambda: inbox.count("vscbf/ur3/event") >= 1, WAIT_S)
@@ -229,7 +230,8 @@ def test_forged_puts_are_denied_on_loopback_without_tls_and_commands_off():
                 forger.put("vscbf/ghost/state", json.dumps({"forged": i}))
             token = forger.liveliness().declare_token("vscbf/ghost/alive")
             time.sleep(SETTLE_S)
-            assert wait_for(lambda: pub.publish_state(make_step(), CTX) and inbox.count("vscbf/ur3/state") >= 3,
+            assert wait_for(lambda: pub.publish_state(make_step(), CTX)
+                            and inbox.count("vscbf/ur3/state") >= 3,
                             WAIT_S)
             time.sleep(SETTLE_S)
             assert not [p for _, _, p, _ in inbox.samples if b"forged" in p]
@@ -256,7 +258,8 @@ def test_listening_beyond_loopback_without_tls_is_refused(listen):
 
 
 def test_loopback_and_tls_listeners_are_accepted(certs):
-    for listen in ("tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tcp/localhost:7447", "unixsock-stream//tmp/z.sock"):
+    for listen in ("tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tcp/localhost:7447",
+                   "unixsock-stream//tmp/z.sock"):
         TelemetryConfig(listen=(listen,))
     cfg = TelemetryConfig.from_mapping({"listen": ["tls/0.0.0.0:7447"], "tls_root_ca": str(certs / "ca.pem"),
                                         "tls_certificate": str(certs / "service.pem"),
@@ -272,8 +275,8 @@ def test_zid_allow_lists_are_refused_and_commands_need_authentication(certs, tmp
         TelemetryConfig(commands_enabled=True, operator_identities=("operator-alice",))
     assert info.value.key == "telemetry.commands_enabled"
     with pytest.raises(ConfigError) as info:
-        TelemetryConfig(commands_enabled=True, listen=("tls/127.0.0.1:1",), tls_root_ca="a", tls_certificate="b",
-                        tls_private_key="c")
+        TelemetryConfig(commands_enabled=True, listen=("tls/127.0.0.1:1",), tls_root_ca="a",
+                        tls_certificate="b", tls_private_key="c")
     assert info.value.key == "telemetry.operator_identities"
     with pytest.raises(ConfigError) as info:
         TelemetryConfig(listen=("tls/127.0.0.1:1",), tls_root_ca="a")

@@ -340,7 +340,8 @@ def test_config_constructor_validates():
 def test_access_control_admits_commands_only_from_the_operators(tmp_path):
     users = tmp_path / "users.txt"
     users.write_text("op-b:secret\n")
-    (tmp_path / "zenoh.json5").write_text(json.dumps({"transport": {"auth": {"usrpwd": {"dictionary_file": str(users)}}}}))
+    auth = {"transport": {"auth": {"usrpwd": {"dictionary_file": str(users)}}}}
+    (tmp_path / "zenoh.json5").write_text(json.dumps(auth))
     cfg = TelemetryConfig(commands_enabled=True, operator_identities=("operator-a", "op-b"),
                           zenoh_config=str(tmp_path / "zenoh.json5"))
     acl = zenoh_config_dict(cfg)["access_control"]

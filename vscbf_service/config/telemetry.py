@@ -165,7 +165,8 @@ class TelemetryConfig:
         if "allowed_command_peers" in data:
             raise ConfigError("Zenoh IDs are not identities (any peer can claim one) and are no longer "
                               "accepted: list certificate common names or user names in "
-                              "telemetry.operator_identities", file=file, key=f"{section}.allowed_command_peers")
+                              "telemetry.operator_identities",
+                              file=file, key=f"{section}.allowed_command_peers")
         unknown = sorted(set(data) - set(fields))
         if unknown:
             raise ConfigError(

@@ -156,7 +156,8 @@ def init_certs(directory: str | Path, *, operators: Sequence[str] = ("operator",
     for stem in stems:
         out[stem], _ = issue(directory, stem, stem)
         conf = directory / f"zenoh-{stem}.json5"
-        _write(conf, (json.dumps(peer_zenoh_config(directory, stem, connect), indent=2) + "\n").encode(), False)
+        text = json.dumps(peer_zenoh_config(directory, stem, connect), indent=2) + "\n"
+        _write(conf, text.encode(), False)
         out[f"zenoh-{stem}"] = conf
     return out
 

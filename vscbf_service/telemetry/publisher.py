@@ -409,7 +409,8 @@ class TelemetryPublisher:
                 return
             count, self._refused_pending = self._refused_pending, 0
             self._refused_reported_s = now
-        self.publish_event("commands_refused", f"{count} command(s) refused: not pause, resume, stop or start",
+        self.publish_event("commands_refused",
+                           f"{count} command(s) refused: not pause, resume, stop or start",
                            level="warning", data={"count": count, "accepted": False})
 
     def _run(self) -> None:
