@@ -339,7 +339,10 @@ def _service_config(tmp: Path, mock: Any, **extra: str) -> Path:
         f'[telemetry]\nrobot = "t{os.getpid()}"\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n'
     )
     for section, body in extra.items():
-        text += f"[{section}]\n{body}\n"
+        if f"[{section}]\n" in text:  # a table given once: its keys go under the existing header
+            text = text.replace(f"[{section}]\n", f"[{section}]\n{body}\n", 1)
+        else:
+            text += f"[{section}]\n{body}\n"
     path = tmp / "service.toml"
     path.write_text(text)
     return path
@@ -523,3 +526,46 @@ def test_a_service_restarted_after_sigkill_holds_the_arm_until_vscbf_start(tmp_p
     finally:
         if second.poll() is None:
             second.kill()
+
+
+# ----------------------------------------------------------------------------- checked before anything connects
+
+
+def _bad_scene(tmp: Path) -> str:
+    from sim.scene import scenes_dir
+
+    text = (scenes_dir() / "paper.toml").read_text().replace("size_m = [0.025, 0.07]", "size_m = [-1.0, 0.07]", 1)
+    path = tmp / "bad-scene.toml"
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.mark.parametrize("case", ["missing_scene", "bad_scene", "missing_recording", "missing_certificate",
+                                  "unwritable_runs"])
+def test_a_bad_file_or_runs_directory_exits_2_before_anything_connects(tmp_path, mock_robot, case):
+    run_dir = tmp_path / "runs" / "run"
+    extra: dict[str, str] = {}
+    if case == "missing_scene":
+        extra, key, words = {"service": 'scene = "missing-scene.toml"'}, "service.scene", "missing-scene.toml"
+    elif case == "bad_scene":
+        extra, key, words = {"service": f'scene = "{_bad_scene(tmp_path)}"'}, "service.scene", "bad-scene.toml"
+    elif case == "missing_recording":
+        extra = {"service": 'camera = "replay"\nrecording = "no-such.bag"'}
+        key, words = "service.recording", "no-such.bag"
+    elif case == "missing_certificate":
+        extra = {"telemetry": f'tls_root_ca = "{tmp_path}/ca.pem"\n'
+                              f'tls_certificate = "{tmp_path}/s.pem"\ntls_private_key = "{tmp_path}/s.key"'}
+        key, words = "telemetry.tls_root_ca", "ca.pem"
+    else:
+        (tmp_path / "runs").write_text("a file, not a directory")
+        key, words = "service.run_dir", "not writable"
+    path = _service_config(tmp_path, mock_robot, **extra)
+    if case == "missing_certificate":
+        path.write_text(path.read_text().replace('listen = ["tcp/', 'listen = ["tls/'))
+    proc = _start_service(path, run_dir)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2, err[-2000:]
+    assert key in err and words in err and str(path) in err, err[-2000:]
+    # Nothing connected: no RTDE client, no stop ever sent, no run directory.
+    assert mock_robot.rtde.streaming_clients == 0 and not mock_robot.stop_log.times
+    assert not run_dir.exists()

@@ -175,6 +175,23 @@ def start_mock_robot(cfg: VscbfConfig, config_path: Path) -> subprocess.Popen[by
                              svc.mock_robot_start_timeout_s)
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM when the parent dies, even by SIGKILL (Linux).
+
+    PR_SET_PDEATHSIG fires when the thread that forked exits: the service starts the
+    mock robot from its main thread, which lives as long as the service.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    if os.getppid() == 1:  # the parent died before prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def launch_mock_robot(
     cfg: VscbfConfig, backend: str, scene: str, timeout_s: float, *, quiet: bool = False
 ) -> subprocess.Popen[bytes]:
@@ -193,7 +210,7 @@ def launch_mock_robot(
     ]
     out = subprocess.DEVNULL if quiet else None
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=out,
-                            env={**os.environ, "MUJOCO_GL": "egl"})
+                            env={**os.environ, "MUJOCO_GL": "egl"}, preexec_fn=_die_with_parent)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -234,6 +251,55 @@ def build_camera(cfg: VscbfConfig, config_path: Path, robot: Any) -> tuple[Any, 
     return RecordingSource(_resolve(svc.recording, config_path), real_time=svc.replay_realtime), None, None
 
 
+def preflight(cfg: VscbfConfig, config_path: Path, run_dir: Path) -> None:
+    """Everything checked before anything connects or starts; ``ConfigError`` naming file and key.
+
+    The files the configuration names (the scene, validated as the simulator loads it;
+    the recording; the TLS certificates and the Zenoh configuration, built as the
+    session will be), and the runs directory writable. Nothing is opened on the network
+    and no process is started.
+    """
+    svc, tel = cfg.service, cfg.telemetry
+    if svc.camera == "sim" or svc.start_mock_robot:
+        from sim.scene import load_scene
+
+        try:
+            load_scene(_resolve(svc.scene, config_path))
+        except ConfigError as error:
+            raise ConfigError(str(error), file=config_path, key="service.scene") from error
+    if svc.camera == "replay":
+        recording = Path(_resolve(svc.recording, config_path))
+        if not recording.exists():
+            raise ConfigError(f"no such recording: {recording}", file=config_path, key="service.recording")
+    for key, name in tel.files().items():
+        file = Path(name)
+        if not file.is_file():
+            raise ConfigError(f"no such file: {file}", file=config_path, key=key)
+        try:
+            with open(file, "rb"):
+                pass
+        except OSError as error:
+            raise ConfigError(f"cannot read {file}: {error.strerror}", file=config_path, key=key) from error
+    from vscbf_service.telemetry.access import check_zenoh_config
+
+    try:
+        check_zenoh_config(tel)
+    except ConfigError as error:
+        if error.file is not None:
+            raise
+        message = str(error).removeprefix(f"{error.key}: ")
+        raise ConfigError(message, file=config_path, key=error.key or "telemetry") from error
+    root = run_dir.parent
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        probe = root / f".vscbf-write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as error:
+        raise ConfigError(f"the runs directory {root} is not writable: {error.strerror or error}",
+                          file=config_path, key="service.run_dir") from error
+
+
 def new_run_dir(cfg: VscbfConfig) -> Path:
     """``service.run_dir/<UTC time>-<robot>`` (relative run_dir: to the working directory)."""
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%S.%fZ")
@@ -258,6 +324,11 @@ def run_service(
     status = EXIT_ROBOT_LOST
     service: Service | None = None
     try:
+        try:
+            preflight(cfg, config_path, run_dir)
+        except ConfigError as error:
+            log.error("bad configuration: %s", error, extra={"event": {"kind": "config_error"}})
+            return EXIT_CONFIG
         try:
             mock = start_mock_robot(cfg, config_path)
             robot = RTDEClient.from_config(cfg)
