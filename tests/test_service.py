@@ -8,6 +8,7 @@ recovers or exits as its module docstring documents.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -15,6 +16,7 @@ import os
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 from typing import Any
@@ -528,13 +530,14 @@ def test_a_service_restarted_after_sigkill_holds_the_arm_until_vscbf_start(tmp_p
             second.kill()
 
 
-# ----------------------------------------------------------------------------- checked before anything connects
+# ----------------------------------------------------------------------- checked before anything connects
 
 
 def _bad_scene(tmp: Path) -> str:
     from sim.scene import scenes_dir
 
-    text = (scenes_dir() / "paper.toml").read_text().replace("size_m = [0.025, 0.07]", "size_m = [-1.0, 0.07]", 1)
+    text = (scenes_dir() / "paper.toml").read_text()
+    text = text.replace("size_m = [0.025, 0.07]", "size_m = [-1.0, 0.07]", 1)  # obstacle_a's radius
     path = tmp / "bad-scene.toml"
     path.write_text(text)
     return str(path)
@@ -548,7 +551,8 @@ def test_a_bad_file_or_runs_directory_exits_2_before_anything_connects(tmp_path,
     if case == "missing_scene":
         extra, key, words = {"service": 'scene = "missing-scene.toml"'}, "service.scene", "missing-scene.toml"
     elif case == "bad_scene":
-        extra, key, words = {"service": f'scene = "{_bad_scene(tmp_path)}"'}, "service.scene", "bad-scene.toml"
+        extra = {"service": f'scene = "{_bad_scene(tmp_path)}"'}
+        key, words = "service.scene", "bad-scene.toml"
     elif case == "missing_recording":
         extra = {"service": 'camera = "replay"\nrecording = "no-such.bag"'}
         key, words = "service.recording", "no-such.bag"
@@ -569,3 +573,45 @@ def test_a_bad_file_or_runs_directory_exits_2_before_anything_connects(tmp_path,
     # Nothing connected: no RTDE client, no stop ever sent, no run directory.
     assert mock_robot.rtde.streaming_clients == 0 and not mock_robot.stop_log.times
     assert not run_dir.exists()
+
+
+def test_the_mock_robot_child_dies_with_a_sigkilled_parent(tmp_path):
+    ports = [free_port() for _ in range(3)]
+    code = textwrap.dedent(f"""
+        import dataclasses, sys, time
+        from vscbf_service.config import config_dir, load_config
+        from vscbf_service.runtime.run_cli import launch_mock_robot
+        cfg = load_config(config_dir() / "sim.toml")
+        cfg = dataclasses.replace(cfg, rtde=dataclasses.replace(
+            cfg.rtde, rtde_port={ports[0]}, secondary_port={ports[1]}, dashboard_port={ports[2]}))
+        proc = launch_mock_robot(cfg, "kinematic", "paper", 60.0, quiet=True)
+        print(proc.pid, flush=True)
+        time.sleep(120)
+    """)
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    child_pid = None
+    try:
+        assert parent.stdout is not None
+        child_pid = int(parent.stdout.readline())
+        os.kill(child_pid, 0)  # alive
+        parent.kill()  # SIGKILL: no atexit, no finally
+        parent.wait(30)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            try:
+                os.kill(child_pid, 0)
+            except ProcessLookupError:
+                break
+            # reaped by init (or still a zombie of ours: a zombie has state Z)
+            stat = Path(f"/proc/{child_pid}/stat")
+            if stat.exists() and stat.read_text().split(")")[-1].split()[0] == "Z":
+                break
+            time.sleep(0.1)
+        else:
+            raise AssertionError(f"the mock robot {child_pid} outlived its SIGKILLed parent")
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        if child_pid is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(child_pid, signal.SIGKILL)

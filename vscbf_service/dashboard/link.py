@@ -142,7 +142,8 @@ class ZenohLink:
                 state = "connecting"
             else:
                 state = "connected" if (self._peers or self._routers) else "disconnected"
-            return LinkStatus(state, self.config.mode or "of the file", self.config.endpoints, self._zid, self._peers,
+            return LinkStatus(state, self.config.mode or "of the file", self.config.endpoints, self._zid,
+                              self._peers,
                               self._routers, self._error, self._dropped, self._attempts,
                               tuple(self._names))
 
