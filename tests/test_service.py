@@ -41,6 +41,7 @@ class RecordingTelemetry:
         self.events: list[tuple[str, str, dict[str, Any]]] = []
         self.states = 0
         self.commands: list[Any] = []
+        self.audit: list[dict[str, Any]] = []
 
     def publish_event(self, kind: str, message: str = "", **kw: Any) -> bool:
         self.events.append((kind, message, kw))
@@ -61,6 +62,10 @@ class RecordingTelemetry:
 
     def set_config(self, cfg: Any) -> None:
         pass
+
+    def take_audit(self) -> list[dict[str, Any]]:
+        out, self.audit = self.audit, []
+        return out
 
     def poll_command(self) -> Any:
         return self.commands.pop(0) if self.commands else None
@@ -275,6 +280,28 @@ def test_pause_and_resume_commands_hold_the_arm_and_stop_always_wins(harness):
     status = h.join()
     assert status == 1  # --once and the task was not done
     assert h.service.task.phase == "stopped" and h.service.task.failure == "stopped by command"
+
+
+def test_every_command_and_its_sender_is_in_the_run_record_and_the_journal(harness, caplog):
+    from vscbf_service.telemetry import Command
+
+    h = harness.start()
+    h.wait_for(lambda: moving(h), 10, "moving")
+    with caplog.at_level(logging.INFO, logger="vscbf.service"):
+        h.telemetry.audit += [{"command": "pause", "sender": "operator-alice", "accepted": True},
+                              {"count": 37, "accepted": False}]
+        h.telemetry.commands.append(Command.PAUSE)
+        h.wait_for(lambda: h.service.paused, 2, "paused")
+        h.telemetry.commands.append(Command.STOP)
+        h.join()
+    events = h.events()
+    cmd = next(e for e in events if e["kind"] == "command")
+    assert cmd["data"]["sender"] == "operator-alice" and cmd["data"]["command"] == "pause"
+    refused = next(e for e in events if e["kind"] == "commands_refused")
+    assert refused["data"]["count"] == 37 and refused["level"] == "warning"
+    assert any("received pause from operator-alice" in r.getMessage() for r in caplog.records)
+    # Not published again: the publisher has put it on telemetry already.
+    assert not [k for k, _, _ in h.telemetry.events if k in ("command", "commands_refused")]
 
 
 def _in_the_loop(tmp_path: Path, probe: Any, **service: Any) -> tuple[Any, list[str]]:

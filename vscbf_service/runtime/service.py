@@ -230,8 +230,8 @@ class Service:
         """Service time [s] since start."""
         return self.clock() - self._t0
 
-    def event(self, kind: str, message: str, *, level: str = "info", **data: Any) -> None:
-        """Log, publish and record one event."""
+    def event(self, kind: str, message: str, *, level: str = "info", publish: bool = True, **data: Any) -> None:
+        """Log, publish (unless ``publish`` is false: telemetry has it already) and record one event."""
         t = self.now_s()
         fields = {"kind": kind, "cause": message, "task_state": self.task.phase, **data}
         log.log(logging.getLevelName(level.upper()), "%s: %s", kind, message, extra={"event": fields})
@@ -239,7 +239,7 @@ class Service:
                   "task_state": self.task.phase, "data": data}
         self._event_seq += 1
         self.writer.write(EVENTS_FILE, record)
-        if self.telemetry is not None:
+        if self.telemetry is not None and publish:
             self.telemetry.publish_event(kind, message, level=level, t_s=t,
                                          data={"task_state": self.task.phase, **data})
 
@@ -411,6 +411,14 @@ class Service:
 
     def _check_requests(self) -> int | None:
         if self.telemetry is not None:
+            # the audit: every command received and who sent it, in events.jsonl and the journal
+            for entry in self.telemetry.take_audit():
+                if entry.get("accepted"):
+                    self.event("command", f"received {entry['command']} from {entry['sender']}",
+                               publish=False, **entry)
+                else:
+                    self.event("commands_refused", f"{entry['count']} command(s) refused",
+                               level="warning", publish=False, **entry)
             # one command a pass: a stop stays pending in the inbox ("stop always wins")
             cmd = self.telemetry.poll_command()
             if cmd is Command.STOP:

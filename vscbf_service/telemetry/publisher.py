@@ -133,6 +133,8 @@ class TelemetryPublisher:
         #: refused commands not yet reported: the count, and when the last report went out
         self._refused_pending = 0
         self._refused_reported_s = -math.inf
+        #: what was received on cmd, for the service's own record (events.jsonl, the journal)
+        self._audit: deque[dict[str, Any]] = deque(maxlen=256)
         self._in_flight = 0
         self._closing = False
         self._closed = False
@@ -341,6 +343,14 @@ class TelemetryPublisher:
         """The command to act on now (stop always wins), or None; see :class:`CommandInbox`."""
         return self._commands.poll()
 
+    def take_audit(self) -> list[dict[str, Any]]:
+        """The commands received since the last call: ``{command, sender, accepted: true}``, and
+        ``{count, accepted: false}`` for refusals (counted, at most one a second)."""
+        with self._cv:
+            out = list(self._audit)
+            self._audit.clear()
+        return out
+
     @property
     def stop_requested(self) -> bool:
         """Whether a ``stop`` command has been received."""
@@ -395,8 +405,10 @@ class TelemetryPublisher:
             if command is None:
                 self._refused_pending += 1
         if command is not None:
-            self.publish_event("command", f"received {command.value} from {sender}",
-                               data={"command": command.value, "sender": sender, "accepted": True})
+            entry = {"command": command.value, "sender": sender, "accepted": True}
+            with self._cv:
+                self._audit.append(entry)
+            self.publish_event("command", f"received {command.value} from {sender}", data=entry)
         else:
             log.warning("command refused (not pause, resume, stop or start) from %s", sender)
         self._report_refused()
@@ -409,6 +421,7 @@ class TelemetryPublisher:
                 return
             count, self._refused_pending = self._refused_pending, 0
             self._refused_reported_s = now
+            self._audit.append({"count": count, "accepted": False})
         self.publish_event("commands_refused",
                            f"{count} command(s) refused: not pause, resume, stop or start",
                            level="warning", data={"count": count, "accepted": False})
