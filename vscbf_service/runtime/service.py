@@ -230,7 +230,8 @@ class Service:
         """Service time [s] since start."""
         return self.clock() - self._t0
 
-    def event(self, kind: str, message: str, *, level: str = "info", publish: bool = True, **data: Any) -> None:
+    def event(self, kind: str, message: str, *, level: str = "info", publish: bool = True,
+              **data: Any) -> None:
         """Log, publish (unless ``publish`` is false: telemetry has it already) and record one event."""
         t = self.now_s()
         fields = {"kind": kind, "cause": message, "task_state": self.task.phase, **data}

@@ -345,7 +345,8 @@ class TelemetryPublisher:
 
     def take_audit(self) -> list[dict[str, Any]]:
         """The commands received since the last call: ``{command, sender, accepted: true}``, and
-        ``{count, accepted: false}`` for refusals (counted, at most one a second)."""
+        ``{count, accepted: false}`` for refusals (counted, at most one a second).
+        """
         with self._cv:
             out = list(self._audit)
             self._audit.clear()
