@@ -344,8 +344,10 @@ class TelemetryPublisher:
         return self._commands.poll()
 
     def take_audit(self) -> list[dict[str, Any]]:
-        """The commands received since the last call: ``{command, sender, accepted: true}``, and
-        ``{count, accepted: false}`` for refusals (counted, at most one a second).
+        """The commands received since the last call, for the service's record.
+
+        ``{command, sender, accepted: true}`` each, and ``{count, accepted: false}`` for
+        refusals (counted, at most one a second).
         """
         with self._cv:
             out = list(self._audit)
