@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import threading
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -166,9 +168,24 @@ def dashboard(*endpoints: str, **overrides: Any) -> Iterator[Dashboard]:
         assert dash.close(WAIT_S)
 
 
-def http(url: str, body: Any = None, headers: dict[str, str] | None = None) -> tuple[int, bytes, Any]:
+def page_token(base: str) -> str:
+    """The token of a freshly served page (as the page's script reads it)."""
+    with urllib.request.urlopen(base, timeout=WAIT_S) as resp:
+        page = resp.read().decode()
+    match = re.search(r'<meta name="vscbf-token" content="([^"]+)">', page)
+    assert match, "the page carries no token"
+    return match.group(1)
+
+
+def http(url: str, body: Any = None, headers: dict[str, str] | None = None, *,
+         as_page: bool = True) -> tuple[int, bytes, Any]:
+    """GET, or POST ``body``; a POST comes as the page's would (its Origin and token) if ``as_page``."""
     data = None if body is None else (body if isinstance(body, bytes) else json.dumps(body).encode())
     hdrs = {"Content-Type": "application/json"} if body is not None else {}
+    if body is not None and as_page:
+        parts = urllib.parse.urlsplit(url)
+        hdrs["Origin"] = f"{parts.scheme}://{parts.netloc}"
+        hdrs["X-Vscbf-Token"] = page_token(f"{parts.scheme}://{parts.netloc}/")
     hdrs.update(headers or {})
     req = urllib.request.Request(url, data=data, headers=hdrs, method="POST" if body is not None else "GET")
     try:
@@ -701,3 +718,34 @@ def test_an_explicit_mode_never_makes_the_dashboard_listen_where_the_file_does_n
                                       "--listen", "tcp/127.0.0.1:7450"])
     listen = json.loads(config_from_args(args).zenoh_config().get_json("listen/endpoints"))
     assert listen == ["tcp/127.0.0.1:7450"]
+
+
+def test_posts_need_this_origin_and_a_served_pages_token_and_no_page_can_be_framed():
+    with LiveRobot("ur3", commands=True) as robot, dashboard(robot.endpoint) as dash:
+        assert wait_for(lambda: "ur3" in dash.fleet.names()
+                        and dash.fleet.commands("ur3", dash.link.zid).enabled)
+        origin = dash.url.rstrip("/")
+        token = page_token(dash.url)
+        assert page_token(dash.url) != token  # one per page served
+        pause = {"robot": "ur3", "command": "pause"}
+        for headers, words in [
+            ({}, "no Origin"),  # no Origin, no token
+            ({"X-Vscbf-Token": token}, "no Origin"),
+            ({"Origin": origin}, "X-Vscbf-Token"),
+            ({"Origin": origin, "X-Vscbf-Token": "guessed"}, "X-Vscbf-Token"),
+            ({"Origin": "http://evil.example", "X-Vscbf-Token": token}, "evil.example"),
+        ]:
+            status, body, _ = http(dash.url + "api/command", pause, headers, as_page=False)
+            assert status == 403 and words in json.loads(body)["error"], (headers, body)
+            status, _, _ = http(dash.url + "api/watch", {"robot": "cell-x"}, headers, as_page=False)
+            assert status == 403
+        time.sleep(0.3)
+        assert robot.pub.counters.commands_received == 0
+        status, _, _ = http(dash.url + "api/command", pause, {"Origin": origin, "X-Vscbf-Token": token},
+                            as_page=False)
+        assert status == 202
+        assert wait_for(lambda: robot.pub.counters.commands_received == 1)
+        for path in ("", "api/poll", "static/dashboard.js", "api/nothing"):
+            _, _, headers = http(dash.url + path)
+            assert headers["X-Frame-Options"] == "DENY", path
+            assert "frame-ancestors 'none'" in headers["Content-Security-Policy"], path

@@ -13,17 +13,23 @@
 ==============================  ==============================================================
 
 The page polls ``/api/poll`` every ``poll_period_s`` (25 Hz by default). Requests
-whose ``Host`` is not this machine are refused (DNS rebinding), and a command must be
-JSON from this origin (a page elsewhere cannot post one through the browser).
+whose ``Host`` is not this machine are refused (DNS rebinding). A POST must be JSON,
+carry this origin's ``Origin`` and the token of a page this server served
+(``X-Vscbf-Token``, from the page's ``<meta name="vscbf-token">``): a page elsewhere can
+neither post through the browser nor read a token. Every reply forbids framing
+(``X-Frame-Options: DENY``, CSP ``frame-ancestors 'none'``): no clickjacking of STOP.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hmac
 import json
 import logging
 import math
+import secrets
 import threading
+from collections import OrderedDict
 from collections.abc import Callable
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -49,6 +55,10 @@ _CONTENT_TYPES = {
 }
 _LOCAL_HOSTS = {"127.0.0.1", "localhost", "::1", "[::1]"}
 _MAX_BODY_BYTES = 4096
+#: how many page tokens are honoured (the newest; a page loaded long ago must reload)
+_MAX_TOKENS = 256
+TOKEN_HEADER = "X-Vscbf-Token"
+_TOKEN_PLACEHOLDER = b'<meta name="vscbf-token" content="">'
 
 
 def static_files() -> dict[str, tuple[bytes, str]]:
@@ -97,6 +107,8 @@ class DashboardServer:
         self._httpd.daemon_threads = True
         self._thread: threading.Thread | None = None
         self._allowed_hosts = _LOCAL_HOSTS | {config.host}
+        self._tokens: OrderedDict[str, None] = OrderedDict()
+        self._tokens_lock = threading.Lock()
 
     @property
     def port(self) -> int:
@@ -161,7 +173,8 @@ class DashboardServer:
             elif url.path == "/favicon.ico":
                 self._send(request, HTTPStatus.NO_CONTENT, b"", "image/x-icon")
             elif url.path in ("/", "/index.html"):
-                self._send(request, HTTPStatus.OK, *self._files["index.html"])
+                page, content_type = self._files["index.html"]
+                self._send(request, HTTPStatus.OK, self._page_with_token(page), content_type)
             elif url.path.startswith("/static/"):
                 entry = self._files.get(url.path.removeprefix("/static/"))
                 if entry is None:
@@ -231,14 +244,32 @@ class DashboardServer:
                                            own_zid=zid, read_only=self.config.read_only)
         return out
 
-    @staticmethod
-    def _body(request: BaseHTTPRequestHandler) -> dict[str, Any]:
+    def _page_with_token(self, page: bytes) -> bytes:
+        """The page with a fresh token of its own in ``<meta name="vscbf-token">``."""
+        token = secrets.token_urlsafe(24)
+        with self._tokens_lock:
+            self._tokens[token] = None
+            while len(self._tokens) > _MAX_TOKENS:
+                self._tokens.popitem(last=False)
+        return page.replace(_TOKEN_PLACEHOLDER, f'<meta name="vscbf-token" content="{token}">'.encode(), 1)
+
+    def _token_known(self, token: str) -> bool:
+        with self._tokens_lock:
+            return any(hmac.compare_digest(token, known) for known in self._tokens)
+
+    def _body(self, request: BaseHTTPRequestHandler) -> dict[str, Any]:
         """The JSON object posted by this page (415, 403 or 400 otherwise)."""
         if request.headers.get("Content-Type", "").split(";")[0].strip() != "application/json":
             raise _ReplyError(HTTPStatus.UNSUPPORTED_MEDIA_TYPE, "the body must be JSON (application/json)")
         origin = request.headers.get("Origin")
-        if origin is not None and origin != f"http://{request.headers.get('Host', '')}":
+        if origin is None:
+            raise _ReplyError(HTTPStatus.FORBIDDEN, "taken only from this page: no Origin header")
+        if origin != f"http://{request.headers.get('Host', '')}":
             raise _ReplyError(HTTPStatus.FORBIDDEN, f"taken only from this page, not from {origin}")
+        token = request.headers.get(TOKEN_HEADER, "")
+        if not token or not self._token_known(token):
+            raise _ReplyError(HTTPStatus.FORBIDDEN, f"taken only from a page served here: "
+                              f"no valid {TOKEN_HEADER} (reload the page)")
         try:
             length = int(request.headers.get("Content-Length", "0"))
         except ValueError:
@@ -284,6 +315,8 @@ class DashboardServer:
         request.send_header("Content-Length", str(len(body)))
         request.send_header("Cache-Control", "no-store")
         request.send_header("X-Content-Type-Options", "nosniff")
+        request.send_header("X-Frame-Options", "DENY")
+        request.send_header("Content-Security-Policy", "frame-ancestors 'none'")
         for key, value in (headers or {}).items():
             request.send_header(key, value)
         request.end_headers()

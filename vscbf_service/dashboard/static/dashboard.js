@@ -268,11 +268,17 @@
     setTimeout(tick, Math.max(0, S.pollMs - (performance.now() - t0)));
   }
 
+  // A POST carries this page's token (the server checks it, and the Origin, the browser's).
+  function postHeaders() {
+    const meta = document.querySelector('meta[name="vscbf-token"]');
+    return { "Content-Type": "application/json", "X-Vscbf-Token": meta ? meta.content : "" };
+  }
+
   async function sendCommand(command) {
     if (!S.robot) return;
     setText("cmd-result", "sending " + command + "…");
     try {
-      const r = await fetch("/api/command", { method: "POST", headers: { "Content-Type": "application/json" },
+      const r = await fetch("/api/command", { method: "POST", headers: postHeaders(),
         body: JSON.stringify({ robot: S.robot, command: command }) });
       const body = await r.json();
       setText("cmd-result", r.ok ? "sent " + command + " to " + S.robot : "not sent: " + (body.error || r.status));
@@ -300,7 +306,7 @@
       e.preventDefault();
       const name = $("watch-name").value.trim();
       if (!name) return;
-      const r = await fetch("/api/watch", { method: "POST", headers: { "Content-Type": "application/json" },
+      const r = await fetch("/api/watch", { method: "POST", headers: postHeaders(),
         body: JSON.stringify({ robot: name }) });
       if (r.ok) { $("watch-name").value = ""; selectRobot(name); }
     });
