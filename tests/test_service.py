@@ -642,3 +642,40 @@ def test_the_mock_robot_child_dies_with_a_sigkilled_parent(tmp_path):
         if child_pid is not None:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(child_pid, signal.SIGKILL)
+
+
+def test_an_unfiltered_run_must_be_meant_and_says_so_every_period(tmp_path, monkeypatch):
+    import dataclasses
+
+    from vscbf_service.config import config_dir, load_config
+    from vscbf_service.errors import ConfigError
+    from vscbf_service.runtime import service as service_module
+
+    path = tmp_path / "off.toml"
+    path.write_text(f'extends = "{config_dir() / "sim.toml"}"\n[filter]\nmode = "off"\n')
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert info.value.key == "filter.allow_unfiltered"
+    path.write_text(path.read_text() + "allow_unfiltered = true\n")
+    assert load_config(path).filter.mode == "off"
+
+    monkeypatch.setattr(service_module, "UNFILTERED_WARNING_PERIOD_S", 0.5)
+    h = Harness(tmp_path)
+    h.service.cfg = dataclasses.replace(h.service.cfg, filter=dataclasses.replace(
+        h.service.cfg.filter, mode="off", allow_unfiltered=True))
+    h.start()
+    try:
+        def warnings() -> int:
+            if not (h.run_dir / "events.jsonl").exists():
+                return 0
+            return sum(e["kind"] == "unfiltered" for e in h.events())
+
+        h.wait_for(lambda: warnings() >= 3, 10, "three warnings")
+        warned = [e for e in h.events() if e["kind"] == "unfiltered"]
+        assert all(e["level"] == "warning" for e in warned)
+        gaps = np.diff([e["t_s"] for e in warned])
+        assert np.all(gaps >= 0.5 - 0.05) and np.all(gaps < 2.0), gaps
+    finally:
+        h.service.request_stop("test over")
+        h.join()
+        h.close()

@@ -235,8 +235,14 @@ class FilterConfig:
     eps_rel: float = 1e-4
     #: OSQP iteration cap; an iterate that reaches it is checked and scaled like any other
     max_iter: int = 500
+    #: mode = "off" (no safety filter: u = u_nom) is refused unless this says so; the
+    #: service then logs a warning event every minute while it runs
+    allow_unfiltered: bool = False
 
     def _validate(self, ctx: LoadContext, key: str) -> None:
+        if self.mode == "off" and not self.allow_unfiltered:
+            raise ctx.error(f"{key}.allow_unfiltered", "filter.mode = 'off' runs the arm without the safety "
+                            "filter: set filter.allow_unfiltered = true to mean it")
         for name in ("lambda_m_per_px2", "d_s_m", "gamma_per_s", "slack_weight", "eps_abs", "eps_rel"):
             if getattr(self, name) <= 0:
                 raise ctx.error(f"{key}.{name}", f"must be > 0, got {getattr(self, name)}")

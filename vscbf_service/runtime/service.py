@@ -80,6 +80,9 @@ from vscbf_service.telemetry.thumbnail import ImageWorker
 
 log = logging.getLogger("vscbf.service")
 
+#: how often a service running with filter.mode = "off" says so [s]
+UNFILTERED_WARNING_PERIOD_S = 60.0
+
 EVENTS_FILE = "events.jsonl"
 
 #: exit statuses of :meth:`Service.run`
@@ -185,6 +188,7 @@ class Service:
         self.end_reason = ""
         self._stop_signal: int | None = None
         self._start_requested: str | None = None
+        self._unfiltered_warned_s = -math.inf
         self._stop_cause = ""
         self._t0 = clock()
         self._loop_started_s = self._t0
@@ -411,6 +415,11 @@ class Service:
         return EXIT_TASK_FAILED
 
     def _check_requests(self) -> int | None:
+        now = self.clock()
+        if self.cfg.filter.mode == "off" and now - self._unfiltered_warned_s >= UNFILTERED_WARNING_PERIOD_S:
+            self._unfiltered_warned_s = now
+            self.event("unfiltered", "filter.mode = 'off': the safety filter is off, u_nom goes to the arm "
+                       "unfiltered (filter.allow_unfiltered)", level="warning")
         if self.telemetry is not None:
             # the audit: every command received and who sent it, in events.jsonl and the journal
             for entry in self.telemetry.take_audit():
