@@ -679,3 +679,25 @@ def test_an_unfiltered_run_must_be_meant_and_says_so_every_period(tmp_path, monk
         h.service.request_stop("test over")
         h.join()
         h.close()
+
+
+def test_a_run_record_that_cannot_be_written_stops_the_arm_and_exits_5(harness, caplog):
+    from vscbf_service.runtime.service import EXIT_RECORD_FAILED
+
+    h = harness.start()
+    h.wait_for(lambda: moving(h), 10, "moving")
+    # Every later line goes to /dev/full: the writer's next flush fails with ENOSPC, for real.
+    writer = h.service.writer
+    full = open("/dev/full", "a", encoding="utf-8")  # noqa: SIM115 - the writer closes it
+    writer._file = lambda name: writer._files.setdefault(name, full)  # type: ignore[method-assign]
+    writer._files = {name: full for name in list(writer._files)}
+    t_fault = time.monotonic()
+    with caplog.at_level(logging.ERROR, logger="vscbf.service"):
+        status = h.join()
+    assert status == EXIT_RECORD_FAILED == 5
+    assert isinstance(writer.error, OSError)
+    stop = h.stops.first_after(t_fault)
+    assert stop is not None  # the arm was stopped
+    assert not h.service._moving
+    assert any("run record cannot be written" in r.getMessage() for r in caplog.records)
+    assert ("record_failed" in [k for k, _, _ in h.telemetry.events])

@@ -91,6 +91,8 @@ EXIT_TASK_FAILED = 1
 EXIT_CONFIG = 2
 EXIT_ROBOT_LOST = 3
 EXIT_PROTECTIVE_STOP = 4
+#: the run record could not be written (a full or failing disk): the arm is stopped
+EXIT_RECORD_FAILED = 5
 
 #: faults that a good cycle clears
 _CYCLE_FAULTS = frozenset({
@@ -450,6 +452,17 @@ class Service:
                 self.event("start", f"started by an operator ({sender}) after: {self.held}", sender=sender)
                 self.held = None
                 self._status()
+        if self.writer.error is not None:  # a run without its record must not go on
+            detected = self.clock()
+            sent = self._stop_arm("run record failed")
+            if not self.task.finished:
+                self.task.stop("the run record cannot be written", self._task_time_s)
+                self._drain_task_events()
+            self.end_reason = f"run record: {self.writer.error}"
+            self.event("record_failed", f"the run record cannot be written, the arm is stopped: "
+                       f"{self.writer.error}", level="error", stop_sent_s=sent - self._t0,
+                       detection_to_stop_ms=(sent - detected) * 1e3)
+            return EXIT_RECORD_FAILED
         if not self._stop_cause:
             return None
         detected = self.clock()
@@ -774,4 +787,7 @@ class Service:
                    completed=summary["completed"], min_h=summary["min_h"],
                    exit_status=self.exit_status, clean=self.exit_status == EXIT_OK)
         self.writer.close()
-        (self.run_dir / SUMMARY_FILE).write_text(json.dumps(jsonable(summary), indent=2))
+        try:
+            (self.run_dir / SUMMARY_FILE).write_text(json.dumps(jsonable(summary), indent=2))
+        except OSError as error:
+            log.error("cannot write %s: %s", self.run_dir / SUMMARY_FILE, error)
