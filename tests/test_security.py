@@ -334,3 +334,31 @@ def test_certs_init_makes_a_ca_and_certificates_by_role(tmp_path):
     cert = x509.load_pem_x509_certificate((tmp_path / "service.pem").read_bytes())
     sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     assert "192.0.2.10" in {str(ip) for ip in sans.get_values_for_type(x509.IPAddress)}
+
+
+@pytest.mark.parametrize(("toml", "key"), [
+    ("[service]\nframe_timeout_s = 1e9", "service.frame_timeout_s"),
+    ("[service]\nrobot_state_timeout_s = 5.0", "service.robot_state_timeout_s"),
+    ('[rtde]\nhost = "192.0.2.10"\nstall_margin_s = 1e9', "rtde.stall_margin_s"),
+    ("[robot]\nspeed_limits_rad_s = [100.0, 3.0, 3.0, 6.0, 6.0, 6.0]", "robot.speed_limits_rad_s[0]"),
+    ("[loop]\nrate_hz = 1e9", "loop.rate_hz"),
+    ("[loop]\nrate_hz = 90.0", "loop.rate_hz"),
+    ("[task]\ny_d1_px = [700.0, 100.0]", "task.y_d1_px"),
+    ("[task]\ny_d2_px = [100.0, -3.0]", "task.y_d2_px"),
+    ("[task]\nmove_tolerance_m = -0.002", "task.move_tolerance_m"),
+    ("[task]\nplace_tolerance_m = 0.0", "task.place_tolerance_m"),
+    ("[task]\ngoal_px = -1.0", "task.goal_px"),
+    ('[filter]\nmode = "off"', "filter.allow_unfiltered"),
+])
+def test_unbounded_safety_settings_are_refused_at_load_naming_the_key(tmp_path, toml, key):
+    path = tmp_path / "site.toml"
+    path.write_text(f'extends = "{config_dir() / "ur3-d435i.toml"}"\n{toml}\n')
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert info.value.key == key and str(path) in str(info.value), str(info.value)
+
+
+def test_a_mock_robot_on_loopback_may_have_a_longer_stall_margin(tmp_path):
+    path = tmp_path / "sim.toml"
+    path.write_text(f'extends = "{config_dir() / "sim.toml"}"\n[rtde]\nstall_margin_s = 3.0\n')
+    assert load_config(path).rtde.stall_margin_s == 3.0

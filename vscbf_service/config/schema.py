@@ -35,6 +35,8 @@ Gain = tuple[tuple[float, ...], ...]
 IntList = tuple[int, ...]
 StrList = tuple[str, ...]
 
+#: the longest any safety timeout may be [s]: frames, robot state, a stalled RTDE link
+_MAX_TIMEOUT_S = 1.0
 _UR3_SPEED_LIMITS_RAD_S: Vector = (math.pi, math.pi, math.pi, 2 * math.pi, 2 * math.pi, 2 * math.pi)
 
 
@@ -85,8 +87,10 @@ class RobotConfig:
         for i, (op, hw) in enumerate(
             zip(self.operating_speed_limits_rad_s, self.speed_limits_rad_s, strict=True)
         ):
-            if hw <= 0:
-                raise ctx.error(f"{key}.speed_limits_rad_s[{i}]", f"must be > 0, got {hw}")
+            if not 0 < hw <= _UR3_SPEED_LIMITS_RAD_S[i] + 1e-4:  # the files give 5 decimals
+                raise ctx.error(f"{key}.speed_limits_rad_s[{i}]",
+                                f"must be in (0, {_UR3_SPEED_LIMITS_RAD_S[i]:.4f}] rad/s (the UR3's hardware "
+                                f"limit), got {hw}")
             if not 0 < op <= hw:
                 raise ctx.error(
                     f"{key}.operating_speed_limits_rad_s[{i}]",
@@ -131,6 +135,9 @@ class CameraConfig:
 
     width_px: int = 640
     height_px: int = 480
+    #: the highest frame rate the camera delivers at width_px x height_px [Hz] (D435i
+    #: colour at 640x480: 60); loop.rate_hz may not exceed it
+    max_rate_hz: float = 60.0
     #: y_ξ, the constant pixel of the end effector in the image [px]
     end_effector_px: Vector = _vec(2, (320.0, 330.0))
     nominal: CameraPhysicalConfig = field(default_factory=CameraPhysicalConfig)
@@ -139,6 +146,8 @@ class CameraConfig:
     def _validate(self, ctx: LoadContext, key: str) -> None:
         if self.width_px <= 0 or self.height_px <= 0:
             raise ctx.error(f"{key}.width_px", "image size must be positive")
+        if not (math.isfinite(self.max_rate_hz) and 0 < self.max_rate_hz <= 1000):
+            raise ctx.error(f"{key}.max_rate_hz", f"must be in (0, 1000] Hz, got {self.max_rate_hz}")
         n, b = self.nominal, self.bounds
         for name in ("fx_px", "fy_px", "cx_px", "cy_px"):
             lo, hi = getattr(b, name)
@@ -263,8 +272,8 @@ class LoopConfig:
     excitation_amplitude_rad: float = 0.1
 
     def _validate(self, ctx: LoadContext, key: str) -> None:
-        if self.rate_hz <= 0:
-            raise ctx.error(f"{key}.rate_hz", f"must be > 0, got {self.rate_hz}")
+        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise ctx.error(f"{key}.rate_hz", f"must be finite and > 0, got {self.rate_hz}")
         if self.excitation_s < 0:
             raise ctx.error(f"{key}.excitation_s", f"must be >= 0, got {self.excitation_s}")
 
@@ -323,8 +332,13 @@ class RtdeConfig:
                 f"must be 0 (fieldbus range 0–23) or 24 (external-client range 24–47), so that"
                 f" registers base..base+7 fit in one range; got {base}",
             )
-        if self.stall_margin_s < 0:
+        if not (math.isfinite(self.stall_margin_s) and self.stall_margin_s >= 0):
             raise ctx.error(f"{key}.stall_margin_s", f"must be >= 0, got {self.stall_margin_s}")
+        # A real arm (not on this machine): a lost link must stop it within a second. A
+        # robot on loopback (the mock robot, URSim) may be given more room on a loaded PC.
+        if self.stall_margin_s > _MAX_TIMEOUT_S and self.host not in ("127.0.0.1", "localhost", "::1"):
+            raise ctx.error(f"{key}.stall_margin_s", f"must be <= {_MAX_TIMEOUT_S} s for a robot at "
+                            f"{self.host}, got {self.stall_margin_s}")
         if not 0 < self.speedj_acceleration_rad_s2 <= _MAX_SPEEDJ_ACCEL_RAD_S2:
             raise ctx.error(
                 f"{key}.speedj_acceleration_rad_s2",
@@ -386,7 +400,8 @@ class TaskConfig:
 
     def _validate(self, ctx: LoadContext, key: str) -> None:
         for name in ("goal_px", "accel_rad_s2", "command_time_s", "max_speed_m_s", "max_rate_rad_s",
-                     "move_gain_per_s", "move_tolerance_m", "move_timeout_s", "servo_timeout_s"):
+                     "move_gain_per_s", "move_tolerance_m", "move_timeout_s", "servo_timeout_s",
+                     "place_tolerance_m"):
             if getattr(self, name) <= 0:
                 raise ctx.error(f"{key}.{name}", f"must be > 0, got {getattr(self, name)}")
         for name in ("hold_s", "lost_timeout_s", "gripper_s", "lift_m", "retreat_m", "pregrasp_height_m"):
@@ -476,6 +491,10 @@ class ServiceConfig:
                             f"must be distinct CPU numbers >= 0, got {list(self.loop_cpus)}")
         if not 0 <= self.realtime_priority <= 99:
             raise ctx.error(f"{key}.realtime_priority", f"must be in 0..99, got {self.realtime_priority}")
+        for name in ("frame_timeout_s", "robot_state_timeout_s"):
+            if getattr(self, name) > _MAX_TIMEOUT_S:
+                raise ctx.error(f"{key}.{name}", f"must be <= {_MAX_TIMEOUT_S} s (the arm moves blind "
+                                f"that long), got {getattr(self, name)}")
         if self.health_poll_s > 0.05:
             raise ctx.error(f"{key}.health_poll_s", f"must be <= 0.05 s, got {self.health_poll_s}")
         if self.camera == "replay" and not self.recording:
@@ -505,3 +524,17 @@ class VscbfConfig:
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
     service: ServiceConfig = field(default_factory=ServiceConfig)
+
+    def _validate(self, ctx: LoadContext, key: str) -> None:
+        # across sections: the loop no faster than the camera, the targets inside the image
+        if self.loop.rate_hz > self.camera.max_rate_hz:
+            raise ctx.error("loop.rate_hz", f"must be <= camera.max_rate_hz = {self.camera.max_rate_hz} Hz "
+                            f"(the camera's rate), got {self.loop.rate_hz}")
+        w, h = self.camera.width_px, self.camera.height_px
+        for name in ("y_d1_px", "y_d2_px"):
+            u, v = getattr(self.task, name)
+            if not (0 <= u < w and 0 <= v < h):
+                raise ctx.error(f"task.{name}", f"must be inside the {w} x {h} image, got [{u}, {v}]")
+        u, v = self.camera.end_effector_px
+        if not (0 <= u < w and 0 <= v < h):
+            raise ctx.error("camera.end_effector_px", f"must be inside the {w} x {h} image, got [{u}, {v}]")
