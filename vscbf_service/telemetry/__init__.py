@@ -11,7 +11,7 @@ Key expressions, with ``<robot>`` = :attr:`TelemetryConfig.robot`:
 ``vscbf/<robot>/status``    queryable, JSON ``vscbf.status/1`` (latest snapshot)
 ``vscbf/<robot>/config``    queryable, JSON ``vscbf.config/1``
 ``vscbf/<robot>/cmd``       subscriber, only with ``commands_enabled``: ``pause``,
-                            ``resume``, ``stop`` (plain text or JSON ``vscbf.cmd/1``)
+                            ``resume``, ``stop``, ``start`` (text or JSON ``vscbf.cmd/1``)
 ==========================  ==========================================================
 
 One module per concept: :mod:`~vscbf_service.telemetry.messages` (schemas, fields and
@@ -19,12 +19,14 @@ their units, encoders), :mod:`~vscbf_service.telemetry.commands` (parsing, the i
 loop polls), :mod:`~vscbf_service.telemetry.access` (the session's Zenoh configuration
 and access control), :mod:`~vscbf_service.telemetry.publisher` (queues and the thread
 that owns the session) and :mod:`~vscbf_service.telemetry.thumbnail` (the image stream's
-overlays and JPEG). The ``[telemetry]`` schema is :class:`vscbf_service.config.TelemetryConfig`.
+overlays and JPEG), :mod:`~vscbf_service.telemetry.certs` (the CA and certificates of
+``vscbf certs init``). The ``[telemetry]`` schema is :class:`vscbf_service.config.TelemetryConfig`.
 
-Commands are off by default. When on, the service's Zenoh config carries an access
-control list (:func:`~vscbf_service.telemetry.access.access_control`) that admits
-``put`` on ``vscbf/<robot>/cmd`` only from the Zenoh IDs in ``allowed_command_peers``;
-every peer may still subscribe and query within ``vscbf/<robot>/**``.
+The service's Zenoh config always carries an access control list
+(:func:`~vscbf_service.telemetry.access.access_control`): only the service puts within
+``vscbf/<robot>/**``; every peer may subscribe and query; ``put`` on
+``vscbf/<robot>/cmd`` only from ``operator_identities`` (certificate common names or
+user names, never Zenoh IDs), and only when commands are on.
 """
 
 from vscbf_service.config.telemetry import TelemetryConfig

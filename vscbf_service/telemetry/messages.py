@@ -142,14 +142,15 @@ STATUS_FIELDS: Mapping[str, str] = {
 CONFIG_FIELDS: Mapping[str, str] = {
     "schema": '"vscbf.config/1"',
     "robot": "robot name",
-    "config": "the service configuration, as loaded (set_config)",
-    "telemetry": "the telemetry configuration (TelemetryConfig)",
+    "config": "the service configuration, as loaded, its telemetry as below",
+    "telemetry": "the telemetry configuration, without operators or file paths",
 }
 
 #: ``vscbf.cmd/1``: a command put on ``vscbf/<robot>/cmd`` (or just the word as text).
 COMMAND_FIELDS: Mapping[str, str] = {
     "schema": '"vscbf.cmd/1" (optional)',
-    "command": "pause, resume or stop",
+    "command": "pause, resume, stop or start",
+    "sender": "the sender's identity, for the audit (optional; its certificate admits it)",
 }
 
 
