@@ -701,3 +701,26 @@ def test_a_run_record_that_cannot_be_written_stops_the_arm_and_exits_5(harness, 
     assert not h.service._moving
     assert any("run record cannot be written" in r.getMessage() for r in caplog.records)
     assert ("record_failed" in [k for k, _, _ in h.telemetry.events])
+
+
+def test_a_held_service_moves_only_after_an_operators_start_command(harness):
+    from vscbf_service.telemetry import Command
+
+    h = harness
+    h.service.held = "the previous run r0 ended without an exit event (killed or crashed)"
+    h.start()
+    h.wait_for(lambda: (h.run_dir / "events.jsonl").exists()
+               and any(e["kind"] == "held" for e in h.events()), 10, "the held event")
+    time.sleep(1.5)
+    assert not h.service._moving and not moving(h)  # nothing moved
+    assert not [e for e in h.events() if e["kind"] == "phase"]
+    h.telemetry.commands.append(Command.RESUME)  # not a start: still held
+    time.sleep(0.5)
+    assert h.service.held is not None and not h.service._moving
+    h.telemetry.commands.append(Command.START)
+    h.wait_for(lambda: moving(h), 10, "moving after start")
+    h.wait_for(lambda: any(e["kind"] == "start" for e in h.events()), 5, "the start event")
+    started = next(e for e in h.events() if e["kind"] == "start")
+    assert "killed or crashed" in started["message"]
+    h.telemetry.commands.append(Command.STOP)
+    h.join()
