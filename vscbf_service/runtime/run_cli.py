@@ -15,6 +15,7 @@ during ``--once``). A short summary is printed to stdout at the end.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
 import json
 import logging
@@ -70,6 +71,10 @@ def _cmd_start(args: argparse.Namespace) -> int:
     pid_file = Path(cfg.service.run_dir) / PID_FILE
     try:
         pid = int(pid_file.read_text().strip())
+        # A stale file may name a process that is not the service (SIGUSR1 would kill it).
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        if not any(b"vscbf" in part for part in cmdline) or b"run" not in cmdline:
+            raise ValueError(f"process {pid} is not a running vscbf service")
         os.kill(pid, signal.SIGUSR1)
     except (OSError, ValueError) as error:
         print(f"vscbf start: no running service found through {pid_file}: {error}", file=sys.stderr)
@@ -377,6 +382,8 @@ def run_service(
         except OSError as error:
             log.warning("cannot write %s (vscbf start will not find this service): %s", pid_file, error)
         status = service.run()
+        with contextlib.suppress(OSError):
+            pid_file.unlink()
         return status
     finally:
         for closer in (
