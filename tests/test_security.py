@@ -362,3 +362,46 @@ def test_a_mock_robot_on_loopback_may_have_a_longer_stall_margin(tmp_path):
     path = tmp_path / "sim.toml"
     path.write_text(f'extends = "{config_dir() / "sim.toml"}"\n[rtde]\nstall_margin_s = 3.0\n')
     assert load_config(path).rtde.stall_margin_s == 3.0
+
+
+def test_user_password_identities_admit_operators_and_refuse_everyone_else(tmp_path):
+    """Zenoh's usrpwd through telemetry.zenoh_config: the user name is the identity."""
+    port = free_port()
+    users = tmp_path / "users.txt"
+    users.write_text("operator-carol:s3cret\nviewer-dan:pw2\n")
+    service_file = tmp_path / "zenoh-service.json5"
+    service_file.write_text(json.dumps({"transport": {"auth": {"usrpwd": {
+        "user": "vscbf-service", "password": "unused", "dictionary_file": str(users)}}}}))
+    cfg = TelemetryConfig(listen=(f"tcp/127.0.0.1:{port}",), zenoh_config=str(service_file),
+                          commands_enabled=True, operator_identities=("operator-carol",))
+    check_zenoh_config(cfg)
+    pub = TelemetryPublisher(cfg).start()
+
+    def client(user: str | None, password: str | None) -> zenoh.Session:
+        conf: dict[str, Any] = {"mode": "client", "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+                                "scouting": {"multicast": {"enabled": False}}}
+        if user is not None:
+            conf["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
+        return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+
+    try:
+        assert pub.wait_ready(WAIT_S), pub.error
+        for user, password in ((None, None), ("operator-carol", "wrong")):
+            with pytest.raises(zenoh.ZError):
+                client(user, password).close()
+        viewer = client("viewer-dan", "pw2")
+        try:
+            viewer.put("vscbf/ur3/cmd", "stop")
+            status = query_json(viewer, "vscbf/ur3/status")["vscbf/ur3/status"]  # viewers may query
+            assert status["telemetry"]["commands_received"] == 0 and not pub.stop_requested
+        finally:
+            viewer.close()
+        operator = client("operator-carol", "s3cret")
+        try:
+            operator.put("vscbf/ur3/cmd", "pause")
+            assert wait_for(lambda: pub.counters.commands_received == 1, WAIT_S)
+            assert pub.poll_command() is Command.PAUSE
+        finally:
+            operator.close()
+    finally:
+        assert pub.close(WAIT_S)
