@@ -20,7 +20,7 @@ import pytest
 import zenoh
 from service_process import free_port, wait_for
 from test_telemetry import CTX, Inbox, make_step, query_json
-from zenoh_tls import make_certs, tls_session, tls_telemetry
+from zenoh_tls import make_certs, tls_conf, tls_session, tls_telemetry
 
 from vscbf_service.config import config_dir, load_config
 from vscbf_service.config.telemetry import TelemetryConfig
@@ -405,3 +405,30 @@ def test_user_password_identities_admit_operators_and_refuse_everyone_else(tmp_p
             operator.close()
     finally:
         assert pub.close(WAIT_S)
+
+
+def test_only_the_service_certificate_can_serve_tls(certs):
+    """A viewer's or operator's certificate is a client certificate: it cannot pose as the service."""
+    from cryptography import x509
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+
+    def usages(stem: str) -> set[Any]:
+        cert = x509.load_pem_x509_certificate((certs / f"{stem}.pem").read_bytes())
+        return set(cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value)
+
+    assert ExtendedKeyUsageOID.SERVER_AUTH in usages("service")
+    for stem in ("viewer-eve", "operator-alice"):
+        assert usages(stem) == {ExtendedKeyUsageOID.CLIENT_AUTH}
+    # A forger listening with a viewer's certificate: a dashboard that verifies the name refuses it.
+    port = free_port()
+    conf = tls_conf(certs, port, "viewer-eve", mode="peer")
+    conf["connect"] = {"endpoints": []}
+    conf["listen"] = {"endpoints": [f"tls/127.0.0.1:{port}"]}
+    conf["transport"]["link"]["tls"].update(listen_certificate=str(certs / "viewer-eve.pem"),
+                                            listen_private_key=str(certs / "viewer-eve.key"))
+    forger = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+    try:
+        with pytest.raises(zenoh.ZError):
+            tls_session(certs, port, "viewer-bob").close()
+    finally:
+        forger.close()

@@ -79,11 +79,14 @@ def _ca(directory: Path):  # type: ignore[no-untyped-def]
     return cert, key
 
 
-def issue(directory: str | Path, stem: str, cn: str, sans: Sequence[str] = ()) -> tuple[Path, Path]:
+def issue(directory: str | Path, stem: str, cn: str, sans: Sequence[str] = (), *,
+          server: bool = False) -> tuple[Path, Path]:
     """A certificate ``<stem>.pem`` and key ``<stem>.key`` for common name ``cn``, signed by DIR's CA.
 
-    ``sans``: DNS names or IP addresses it is valid for as a TLS server (client and server
-    use). The CA is made first if DIR has none.
+    ``server``: also a TLS server (the service), valid for ``sans`` (DNS names or IP
+    addresses) and localhost; otherwise a client certificate only (operators, viewers):
+    no peer can pose as the service to a dashboard that verifies the name. The CA is
+    made first if DIR has none.
     """
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
@@ -93,25 +96,26 @@ def issue(directory: str | Path, stem: str, cn: str, sans: Sequence[str] = ()) -
     ca_cert, ca_key = _ca(directory)
     key = _key()
     alt: list[x509.GeneralName] = []
-    for san in (*sans, "localhost", "127.0.0.1"):
+    for san in ((*sans, "localhost", "127.0.0.1") if server else ()):
         try:
             alt.append(x509.IPAddress(ipaddress.ip_address(san)))
         except ValueError:
             alt.append(x509.DNSName(san))
     alt = list(dict.fromkeys(alt))
     now = dt.datetime.now(dt.UTC)
-    cert = (
+    builder = (
         x509.CertificateBuilder()
         .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)]))
         .issuer_name(ca_cert.subject).public_key(key.public_key())
         .serial_number(x509.random_serial_number())
         .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=_DAYS))
         .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-        .add_extension(x509.SubjectAlternativeName(alt), critical=False)
-        .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
-                                              ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
-        .sign(ca_key, hashes.SHA256())
     )
+    if alt:
+        builder = builder.add_extension(x509.SubjectAlternativeName(alt), critical=False)
+    usages = [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH] if server \
+        else [ExtendedKeyUsageOID.CLIENT_AUTH]
+    cert = builder.add_extension(x509.ExtendedKeyUsage(usages), critical=False).sign(ca_key, hashes.SHA256())
     key_path, cert_path = directory / f"{stem}.key", directory / f"{stem}.pem"
     _write(key_path, _pem_key(key), True)
     _write(cert_path, cert.public_bytes(serialization.Encoding.PEM), False)
@@ -151,7 +155,7 @@ def init_certs(directory: str | Path, *, operators: Sequence[str] = ("operator",
     """
     directory = Path(directory)
     out: dict[str, Path] = {"ca": directory / "ca.pem"}
-    out["service"], _ = issue(directory, "service", SERVICE_CN, sans)
+    out["service"], _ = issue(directory, "service", SERVICE_CN, sans, server=True)
     stems = [f"operator-{name}" for name in operators] + [f"viewer-{name}" for name in viewers]
     for stem in stems:
         out[stem], _ = issue(directory, stem, stem)
