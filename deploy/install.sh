@@ -150,6 +150,12 @@ else
   run install -m 0640 -o root -g "$user" "$src/config/ur3-d435i.toml" "$config"
   note "edit rtde.host and the marker ids in $config"
 fi
+# The shipped vscbf.toml listens on tls/0.0.0.0:7447 with mutual TLS: the service's
+# certificate goes here (the service refuses to start, exit 2, until it is in place).
+run install -d -m 0750 -o root -g "$user" "$etc_dir/certs"
+if [ ! -f "$etc_dir/certs/service.pem" ]; then
+  note "install ca.pem, service.pem and service.key (vscbf certs init, on another PC) in $etc_dir/certs: see $prefix/share/README.md, 'Security'"
+fi
 
 # 4 ---------------------------------------------------------------------------------
 step "4/6 systemd unit $unit"
