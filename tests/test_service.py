@@ -688,9 +688,15 @@ def test_a_run_record_that_cannot_be_written_stops_the_arm_and_exits_5(harness, 
     h.wait_for(lambda: moving(h), 10, "moving")
     # Every later line goes to /dev/full: the writer's next flush fails with ENOSPC, for real.
     writer = h.service.writer
-    full = open("/dev/full", "a", encoding="utf-8")  # noqa: SIM115 - the writer closes it
-    writer._file = lambda name: writer._files.setdefault(name, full)  # type: ignore[method-assign]
-    writer._files = {name: full for name in list(writer._files)}
+
+    def full(name: str) -> Any:
+        if name not in writer._files:
+            writer._files[name] = open("/dev/full", "a", encoding="utf-8")  # noqa: SIM115 - the writer closes it
+        return writer._files[name]
+
+    writer._file = full  # type: ignore[method-assign]
+    writer._files = {name: open("/dev/full", "a", encoding="utf-8")  # noqa: SIM115
+                     for name in list(writer._files)}
     t_fault = time.monotonic()
     with caplog.at_level(logging.ERROR, logger="vscbf.service"):
         status = h.join()
