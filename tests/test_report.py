@@ -21,7 +21,9 @@ from vscbf_service.jsonable import jsonable
 from vscbf_service.record.run_dir import write_run_metadata
 from vscbf_service.record.run_record import CycleRecord, RunRecorder
 from vscbf_service.report import ReportError, detect_kind, write_report
-from vscbf_service.report.html import NO_TRUTH, REPORT_FILE, format_value, plots_dir_for
+from vscbf_service.report.html import REPORT_FILE, plots_dir_for
+from vscbf_service.report.markup import format_value
+from vscbf_service.report.run_page import NO_TRUTH
 
 RUN_PLOTS = {"h.png", "pixel_error.png", "theta_error.png", "joint_speeds.png",
              "image_trajectory.png", "clearance.png"}
@@ -288,7 +290,7 @@ def test_cli(run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
 
 
 def test_plots_keep_finite_values_only(campaign_dir: tuple[Path, dict[str, object]]) -> None:
-    from vscbf_service.report.html import campaign_series
+    from vscbf_service.report.campaign_page import campaign_series
 
     d, _ = campaign_dir
     s = campaign_series(json.loads((d / "trials.json").read_text()))
