@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -95,3 +97,69 @@ def test_sighting_box_contains_the_truth_for_any_camera_in_the_box():
     assert len(widths) > 100
     # and it is tighter than the workspace box
     assert np.median(widths) < 0.5 * np.mean(core.box.hi - core.box.lo)
+
+
+def _servo_cycles(cfg, cycles: int = 6):
+    """Run the core's servo on the default scenario; per cycle after the first: θ̂ before and
+    after the step, g, the memory term at the new θ̂ and H (the memory as the step used it),
+    the estimator and dt.
+
+    g = (1/ᶜz) Y(q, q̇_prev, y)ᵀ B Δy is built from camera_model.Y, with q̇_prev the command
+    of the cycle before (the velocity the robot applied), independently of the core.
+    """
+    from vscbf_service import camera_model as cm
+
+    core = ControlCore(cfg)
+    sc = default_scenario(cfg, 0, with_obstacles=False)
+    q, dt, u_prev = sc.q0.copy(), 1 / 30, np.zeros(6)
+    out = []
+    for _ in range(cycles):
+        target, _, _, _ = measure(sc, core.kin, q, core.image_size_px)
+        before = None if core.target is None else core.target.theta.copy()
+        step = core.step(q, dt, target, {}, y_d_px=sc.y_d_px)
+        P = cm.motion_regressor(core.kin.state(q))
+        dy = target.y_px - sc.y_d_px
+        g = cm.Y(P, u_prev, target.y_px).T @ core.B @ dy / target.depth_m
+        est = core.target
+        if before is not None:
+            out.append((before, est.theta.copy(), g, est.memory_term(), est.information(), est, dt))
+        u_prev = step.u
+        q = q + step.u * dt
+    return out
+
+
+def test_core_step_adapts_theta_with_the_corrected_servo_sign():
+    """Through ControlCore.step, the memory term turned down (K = 1e-9 I): each cycle's
+    θ̂ step is dt Γ⁻¹ ((1/ᶜz) YᵀBΔy + Σ Φ_jᵀ K e_j(θ⁺)), MATH.md §5's sign. The paper's
+    minus (in the core, the controller's servo term or the estimator) fails this."""
+    cfg = load_config()
+    cfg = dataclasses.replace(
+        cfg, estimator=dataclasses.replace(
+            cfg.estimator, gamma=1.0, K=((1e-9, 0.0, 0.0), (0.0, 1e-9, 0.0), (0.0, 0.0, 1e-9))
+        ),
+    )
+    cycles = _servo_cycles(cfg)
+    assert len(cycles) >= 4
+    for before, after, g, mem, _, est, dt in cycles:
+        # θ̂(0) is clipped into the box; coordinates on a face are left out (with K ≈ 0 the
+        # coordinates are decoupled, so the others still obey the law exactly)
+        free = (after > est.box.lo) & (after < est.box.hi)
+        assert free.sum() >= 15
+        lhs = est.gamma * (after - before) / dt - mem
+        assert np.abs(g[free]).max() > 0.0
+        np.testing.assert_allclose(lhs[free], g[free], rtol=1e-6, atol=1e-6 * np.abs(g[free]).max())
+
+
+def test_core_step_with_default_gains_is_the_discrete_law():
+    """The same identity with the configured gains, to the solve's rounding (the servo term
+    is then a small part of the step; see the README)."""
+    cfg = load_config()
+    checked = 0
+    for before, after, g, mem, H, est, dt in _servo_cycles(cfg, 40):
+        if not np.all((after > est.box.lo) & (after < est.box.hi)):
+            continue  # the projection acted: the identity is for the unprojected step
+        checked += 1
+        residual = est.gamma * (after - before) / dt - g - mem
+        M = np.diag(est.gamma) + dt * H
+        assert np.linalg.norm(residual) <= 1e-14 * np.linalg.norm(M, 2) * np.linalg.norm(after) / dt
+    assert checked >= 10

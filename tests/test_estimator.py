@@ -481,3 +481,141 @@ def test_servo_term_is_Y_transpose_B_dy_over_depth(seed):
     np.testing.assert_allclose(
         servo_term(P, qdot, y, B, dy, z), expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max()
     )
+
+
+# --------------------------------------------------------------------------- the real update (§5)
+
+
+def _servo_state(seed: int, K: np.ndarray, gamma: float, B_scale: float, samples: int = 30):
+    """A primed estimator, a pose, the measurement and the servo term g = (1/ᶜz) YᵀBΔy.
+
+    g is built from :func:`camera_model.Y` (MATH.md §4), not from the controller's
+    ``servo_term``, so that a sign error there or in the estimator shows.
+    """
+    rng = np.random.default_rng(seed)
+    cam, x = random_camera(rng), visible_point(rng)
+    pool = visible_samples(rng, cam, x, samples + 1)
+    est = estimator(K=K, gamma=gamma)
+    for _, r, y, z in pool[:samples]:
+        est.memory.offer(r, z * np.array([y[0], y[1], 1.0]))
+    q, r, y, z = pool[samples]
+    P = cm.motion_regressor(kin().state(q))
+    qdot = rng.uniform(-0.5, 0.5, 6)
+    B = random_spd(rng, 2, B_scale)
+    dy = y - np.array([rng.uniform(0, IMAGE[0]), rng.uniform(0, IMAGE[1])])
+    g = cm.Y(P, qdot, y).T @ B @ dy / z
+    theta = cm.theta_from_physical(cam, x)
+    return est, (r, y, z), g, dict(cam=cam, x=x, P=P, qdot=qdot, B=B, dy=dy, theta=theta)
+
+
+def _unclipped(est, theta_after):
+    return (theta_after > est.box.lo) & (theta_after < est.box.hi)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_update_is_the_implicit_discretisation_of_the_continuous_law(seed):
+    """The real ``update``: Γ (θ⁺ − θ̂)/dt = (1/ᶜz) YᵀBΔy + Σ_j Φ_jᵀ K e_j(θ⁺), exactly.
+
+    That is MATH.md §5's dθ̂/dt = +(1/ᶜz)Γ⁻¹YᵀBΔy + Γ⁻¹Σ_jΦ_jᵀKe_j with the memory term
+    taken at the new estimate (the proximal step), on every coordinate the projection
+    left alone. Gains where the servo term is a sizeable part of the update.
+    """
+    rng = np.random.default_rng(100 + seed)
+    K = random_spd(rng, 3, 1e-3)
+    est, (r, y, z), g, ctx = _servo_state(seed, K, gamma=float(rng.uniform(0.1, 10.0)), B_scale=1e-5)
+    est.theta = 0.3 * ctx["theta"] + 0.7 * 0.5 * (est.box.lo + est.box.hi)  # away from the box's faces
+    theta0 = est.theta.copy()
+    dt = 1 / 30
+    est.update(r, y, z, dt, servo_term=g)
+    assert np.all(_unclipped(est, est.theta))  # the projection did not act: the identity is exact
+    residual = est.gamma * (est.theta - theta0) / dt - g - est.memory_term(est.theta)
+    # rounding: a backward-stable solve leaves ‖(Γ + dt H) θ⁺ − rhs‖ ~ eps ‖Γ + dt H‖ ‖θ⁺‖
+    M = np.diag(est.gamma) + dt * est.information()
+    tol = 1e-14 * np.linalg.norm(M, 2) * np.linalg.norm(est.theta) / dt
+    assert np.linalg.norm(residual) <= tol, (np.linalg.norm(residual), tol)
+    # the check sees the servo term: a sign error in it leaves 2‖g‖, far above the tolerance
+    assert np.linalg.norm(g) > 1e2 * tol
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_servo_term_alone_moves_theta_along_plus_gamma_inv_Y_transpose_B_dy(seed):
+    """Memory term off (K = 0): θ⁺ − θ̂ = +dt Γ⁻¹ (1/ᶜz) YᵀBΔy, the corrected sign of (27b).
+
+    The servo term's contribution measured on its own: the paper's minus gives exactly the
+    opposite step, so this fails with it.
+    """
+    est, (r, y, z), g, ctx = _servo_state(seed, np.zeros((3, 3)), gamma=1.0, B_scale=1e-6)
+    theta0 = est.theta.copy()
+    dt = 1 / 30
+    est.update(r, y, z, dt, servo_term=g)
+    free = _unclipped(est, est.theta)
+    assert free.sum() >= 30
+    step = est.theta - theta0
+    expected = dt * g / est.gamma
+    np.testing.assert_allclose(step[free], expected[free], rtol=1e-9, atol=1e-12 * np.abs(expected).max())
+    assert np.abs(expected[free]).max() > 1e-6 * np.abs(theta0).max()
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_lyapunov_identity_on_the_real_update(seed):
+    """dV/dt with the image rate ẏ = Aû/ᶜz and θ̂'s rate taken from the real ``update``.
+
+    For the implicit step, exactly: dV/dt = −(1/ᶜz)ΔyᵀBÂÂᵀBΔy − Σ_j e_j(θ̂)ᵀ K e_j(θ⁺)
+    (MATH.md §5's closed form with the memory term at θ⁺), on a step the projection does
+    not touch. With the paper's sign the cross term −2Δθᵀg remains, well above the
+    tolerance (asserted below).
+    """
+    rng = np.random.default_rng(200 + seed)
+    K = random_spd(rng, 3, 1e-3)
+    est, (r, y, z), _, ctx = _servo_state(seed, K, gamma=float(rng.uniform(1e-3, 1.0)), B_scale=1e-6)
+    # θ̂ between the truth and the box's midpoint, q̇ = û at that estimate
+    theta = ctx["theta"]
+    est.theta = 0.5 * (theta + 0.5 * (est.box.lo + est.box.hi))
+    theta0 = est.theta.copy()
+    P, B, dy = ctx["P"], ctx["B"], ctx["dy"]
+    A_hat = cm.interaction_matrix(cm.motion_rows(theta0, P), y)
+    A = cm.interaction_matrix(cm.motion_rows(theta, P), y)
+    u_hat = -A_hat.T @ B @ dy
+    g = cm.Y(P, u_hat, y).T @ B @ dy / z
+    dt = 1 / 30
+    est.update(r, y, z, dt, servo_term=g)
+    assert np.all(_unclipped(est, est.theta))
+    m = est.memory
+    dtheta = theta0 - theta
+    dV = dy @ B @ (A @ u_hat / z) + dtheta @ (est.gamma * (est.theta - theta0) / dt)
+    e_now = m.s[: m.count] - m.r[: m.count] @ theta0.reshape(3, cm.N_ROW).T
+    e_new = m.s[: m.count] - m.r[: m.count] @ est.theta.reshape(3, cm.N_ROW).T
+    first = (dy @ B @ A_hat @ A_hat.T @ B @ dy) / z
+    closed = -first - np.einsum("ji,ik,jk->", e_now, K, e_new)
+    scale = abs(dy @ B @ A @ u_hat / z) + abs(dtheta @ g) + abs(closed)
+    assert abs(dV - closed) <= 1e-8 * scale, (dV, closed, scale)
+    assert abs(dtheta @ g) > 1e-5 * scale  # a paper-sign update would leave 2Δθᵀg
+
+
+def test_step_factor_backward_error_is_at_rounding_level():
+    """(Γ + dt H) θ⁺ = rhs is solved by a factorisation: backward error ~1e-16, not ~1e-8.
+
+    With the default gains and a closed-loop memory, Γ + dt H has a condition number
+    near 1e14; an explicit inverse gives backward errors of order κ·eps.
+    """
+    rng = np.random.default_rng(12)
+    cam, x = random_camera(rng), visible_point(rng)
+    worst = 0.0
+    conds = []
+    for dt in (1 / 30, 1 / 500, 1.0):
+        est = estimator()
+        for _, r, y, z in visible_samples(rng, cam, x, 40, spread=0.3):
+            est.memory.offer(r, z * np.array([y[0], y[1], 1.0]))
+        M = np.diag(est.gamma) + dt * est.information()
+        conds.append(np.linalg.cond(M))
+        for _ in range(5):
+            est.theta = est.box.lo + rng.uniform(size=cm.N_THETA) * (est.box.hi - est.box.lo)
+            g = rng.normal(size=cm.N_THETA) * 1e-3
+            theta_new = est.proximal_step(dt, g)
+            rhs = est.gamma * est.theta + dt * (est.memory.data_term(est.K) + g)
+            backward = np.linalg.norm(M @ theta_new - rhs) / (
+                np.linalg.norm(M, 2) * np.linalg.norm(theta_new) + np.linalg.norm(rhs)
+            )
+            worst = max(worst, backward)
+    assert max(conds) > 1e10  # the ill-conditioned case the factorisation is for
+    assert worst < 1e-14, worst

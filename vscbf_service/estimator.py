@@ -29,10 +29,33 @@ import math
 from typing import NamedTuple
 
 import numpy as np
+from scipy.linalg import lapack
 
 from vscbf_service.camera_model import N_ROW, N_THETA
 from vscbf_service.errors import MeasurementError
 from vscbf_service.intervals import IntervalArray
+
+_potrf = lapack.dpotrf
+_potrs = lapack.dpotrs
+
+
+def _cholesky(M: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factor of the symmetric positive definite ``M``.
+
+    Γ + dt H is positive definite by construction (Γ > 0, H >= 0); a memory whose
+    running sums drifted to a slightly indefinite R is symmetrised and, should LAPACK
+    still find a non-positive pivot, factored with the diagonal raised by the
+    smallest amount that makes it succeed.
+    """
+    M = 0.5 * (M + M.T)
+    L, info = _potrf(M, lower=1, clean=1)
+    shift = 1e-15 * float(np.abs(np.diag(M)).max())
+    for _ in range(60):
+        if info == 0:
+            return np.asarray(L)
+        L, info = _potrf(M + shift * np.eye(len(M)), lower=1, clean=1)
+        shift *= 2.0
+    raise ValueError(f"Γ + dt H is not positive definite (LAPACK dpotrf info {info})")
 
 
 class EstimatorStatus(NamedTuple):
@@ -199,7 +222,7 @@ class AdaptiveEstimator:
         self.memory = SampleMemory(memory_size, min_leverage)
         self.image_size_px = image_size_px
         self._step_cache: tuple[int, float, np.ndarray] | None = None
-        self._affine_cache: tuple[int, float, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
+        self._data_cache: tuple[int, np.ndarray] | None = None
         self._residual_cache: tuple[int, np.ndarray, np.ndarray] | None = None
         self._last_accepted = False
 
@@ -217,12 +240,14 @@ class AdaptiveEstimator:
         E = self.memory.S - Theta @ self.memory.R  # 3x13: Σ_j e_j r_jᵀ
         return (self.K @ E).ravel()
 
-    def _step_matrix(self, dt: float) -> np.ndarray:
-        """(Γ + dt H)⁻¹, cached per memory version and dt.
+    def step_factor(self, dt: float) -> np.ndarray:
+        """The lower Cholesky factor L of Γ + dt H (39x39), cached per memory version and dt.
 
-        With a diagonal K (the usual case) H = K ⊗ R is block diagonal, so the inverse
-        is three 13x13 inverses, returned as a (3, 13, 13) stack; otherwise the full
-        39x39 inverse.
+        The matrix is ill conditioned (about 1e14 with the default gains: Γ spans the box
+        widths and K weights the depth row by 4e5), so it is factored, never inverted: a
+        Cholesky solve is backward stable whatever the diagonal scaling. With a diagonal K
+        (the usual case) H = K ⊗ R is block diagonal and so is L: three 13x13 factors,
+        kept as one block-diagonal matrix so that a step is a single triangular solve.
         """
         cache = self._step_cache
         if cache is not None and cache[0] == self.memory.version and cache[1] == dt:
@@ -230,31 +255,33 @@ class AdaptiveEstimator:
         K = self.K
         R = self.memory.R
         if np.count_nonzero(K - np.diag(np.diag(K))) == 0:
+            L = np.zeros((N_THETA, N_THETA))
             g = self.gamma.reshape(3, N_ROW)
-            G = np.linalg.inv(
-                g[:, :, None] * np.eye(N_ROW)[None] + dt * np.diag(K)[:, None, None] * R[None]
-            )
+            for b in range(3):
+                block = slice(b * N_ROW, (b + 1) * N_ROW)
+                L[block, block] = _cholesky(np.diag(g[b]) + (dt * K[b, b]) * R)
         else:
-            G = np.linalg.inv(np.diag(self.gamma) + dt * self.information())
-        self._step_cache = (self.memory.version, dt, G)
-        return G
+            L = _cholesky(np.diag(self.gamma) + dt * self.information())
+        self._step_cache = (self.memory.version, dt, L)
+        return L
 
-    def _apply_step(self, G: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-        if G.ndim == 3:
-            return (G @ rhs.reshape(3, N_ROW, 1)).ravel()
-        return G @ rhs
+    def proximal_step(self, dt_s: float, servo_term: np.ndarray | None = None) -> np.ndarray:
+        """θ⁺ before the projection: the solution of (Γ + dt H) θ⁺ = Γ θ̂ + dt (g + b).
 
-    def _affine_step(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(G, GΓ, dt G b): the memory part of the step is θ⁺ = GΓ θ + dt G b (cached)."""
-        cache = self._affine_cache
-        if cache is not None and cache[0] == self.memory.version and cache[1] == dt:
-            return cache[2]
-        G = self._step_matrix(dt)
-        b = self.memory.data_term(self.K)
-        GG = G * (self.gamma.reshape(3, 1, N_ROW) if G.ndim == 3 else self.gamma[None, :])
-        out = (G, GG, self._apply_step(G, dt * b))
-        self._affine_cache = (self.memory.version, dt, out)
-        return out
+        Uses the memory as it is now (:meth:`update` offers the cycle's sample first).
+        """
+        L = self.step_factor(dt_s)
+        version = self.memory.version
+        cache = self._data_cache
+        if cache is None or cache[0] != version:
+            cache = self._data_cache = (version, self.memory.data_term(self.K))
+        rhs = self.gamma * self.theta + dt_s * cache[1]
+        if servo_term is not None:
+            rhs += dt_s * servo_term
+        theta, info = _potrs(L, rhs, lower=1)
+        if info != 0:  # pragma: no cover - LAPACK refuses only malformed arguments
+            raise ValueError(f"{self.name}: dpotrs failed with info {info}")
+        return theta
 
     # -- one cycle ----------------------------------------------------------------------
 
@@ -297,10 +324,7 @@ class AdaptiveEstimator:
         """:meth:`update` for inputs the caller has already validated (the control core)."""
         s = np.array([depth_m * y[0], depth_m * y[1], depth_m])
         accepted = self.memory.offer(r, s)
-        G, GG, c = self._affine_step(dt_s)
-        theta = self._apply_step(GG, self.theta) + c
-        if servo_term is not None:
-            theta += self._apply_step(G, dt_s * servo_term)
+        theta = self.proximal_step(dt_s, servo_term)
         self.theta = np.minimum(np.maximum(theta, self.box.lo), self.box.hi)
         self._last_accepted = accepted
         return self.status()
