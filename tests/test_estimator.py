@@ -544,7 +544,7 @@ def test_servo_term_alone_moves_theta_along_plus_gamma_inv_Y_transpose_B_dy(seed
     The servo term's contribution measured on its own: the paper's minus gives exactly the
     opposite step, so this fails with it.
     """
-    est, (r, y, z), g, ctx = _servo_state(seed, np.zeros((3, 3)), gamma=1.0, B_scale=1e-6)
+    est, (r, y, z), g, _ = _servo_state(seed, np.zeros((3, 3)), gamma=1.0, B_scale=1e-6)
     theta0 = est.theta.copy()
     dt = 1 / 30
     est.update(r, y, z, dt, servo_term=g)
@@ -593,10 +593,12 @@ def test_lyapunov_identity_on_the_real_update(seed):
 
 
 def test_step_factor_backward_error_is_at_rounding_level():
-    """(Γ + dt H) θ⁺ = rhs is solved by a factorisation: backward error ~1e-16, not ~1e-8.
+    """(Γ + dt H) θ⁺ = rhs is solved through a factorisation: componentwise backward error
+    max_i |M θ⁺ − rhs|_i / (|M| |θ⁺| + |rhs|)_i at rounding level (~1e-16), where an
+    explicit inverse of M gives 1e-11 to 1e-10 on these matrices.
 
-    With the default gains and a closed-loop memory, Γ + dt H has a condition number
-    near 1e14; an explicit inverse gives backward errors of order κ·eps.
+    The memory comes from small joint motions, as in the excitation phase, so that with
+    the default gains M has a condition number of about 1e12.
     """
     rng = np.random.default_rng(12)
     cam, x = random_camera(rng), visible_point(rng)
@@ -604,7 +606,7 @@ def test_step_factor_backward_error_is_at_rounding_level():
     conds = []
     for dt in (1 / 30, 1 / 500, 1.0):
         est = estimator()
-        for _, r, y, z in visible_samples(rng, cam, x, 40, spread=0.3):
+        for _, r, y, z in visible_samples(rng, cam, x, 40, spread=0.1):
             est.memory.offer(r, z * np.array([y[0], y[1], 1.0]))
         M = np.diag(est.gamma) + dt * est.information()
         conds.append(np.linalg.cond(M))
@@ -613,9 +615,7 @@ def test_step_factor_backward_error_is_at_rounding_level():
             g = rng.normal(size=cm.N_THETA) * 1e-3
             theta_new = est.proximal_step(dt, g)
             rhs = est.gamma * est.theta + dt * (est.memory.data_term(est.K) + g)
-            backward = np.linalg.norm(M @ theta_new - rhs) / (
-                np.linalg.norm(M, 2) * np.linalg.norm(theta_new) + np.linalg.norm(rhs)
-            )
+            backward = np.max(np.abs(M @ theta_new - rhs) / (np.abs(M) @ np.abs(theta_new) + np.abs(rhs)))
             worst = max(worst, backward)
-    assert max(conds) > 1e10  # the ill-conditioned case the factorisation is for
+    assert max(conds) > 1e11  # the ill-conditioned case the factorisation is for
     assert worst < 1e-14, worst
