@@ -139,11 +139,11 @@ def test_too_many_obstacles_fails_closed(setup):
 
 
 def test_solver_failure_gives_zero_with_reason(setup, monkeypatch):
-    """Infeasible, non-convex or otherwise failed solves command zero and say why."""
+    """Infeasible, non-convex or otherwise failed solves command zero and say why (OSQP)."""
     import osqp
 
     _, kin, box, _ = setup
-    sf = make_filter(setup)
+    sf = make_filter(setup, solver="osqp")
     P = cm.motion_regressor(kin.state(Q0))
     infeasible = int(osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE)
     monkeypatch.setattr(sf, "_osqp_solve", lambda A: (infeasible, "primal infeasible", 40, None))
@@ -154,9 +154,9 @@ def test_solver_failure_gives_zero_with_reason(setup, monkeypatch):
 
 
 def test_iterate_at_the_iteration_cap_is_certified(setup):
-    """A solve stopped at max_iter is checked and scaled until the exact rows hold."""
+    """An OSQP solve stopped at max_iter is checked and scaled until the exact rows hold."""
     cfg, kin, box, _ = setup
-    sf = make_filter(setup, max_iter=10, eps_abs=1e-12, eps_rel=1e-12)
+    sf = make_filter(setup, solver="osqp", max_iter=10, eps_abs=1e-12, eps_rel=1e-12)
     rng = np.random.default_rng(5)
     scaled = 0
     for _ in range(20):
@@ -172,6 +172,45 @@ def test_iterate_at_the_iteration_cap_is_certified(setup):
     assert scaled > 0  # the check did act on some iterates
 
 
+def test_daqp_failure_gives_zero_with_reason(setup, monkeypatch):
+    """A DAQP exit flag other than optimal commands zero and names the flag."""
+    _, kin, box, _ = setup
+    sf = make_filter(setup)
+    assert sf.solver == "daqp"
+    P = cm.motion_regressor(kin.state(Q0))
+    u_nom = np.array([0.5, -0.5, 0.5, 1.0, -1.0, 1.0])
+
+    class Infeasible:  # DAQP's Model type is immutable: stand in front of it
+        def __init__(self, model):
+            self.model = model
+
+        def update(self, **data):
+            self.model.update(**data)
+
+        def solve(self):
+            return np.zeros(sf.nx), 0.0, -1, {"iterations": 7}
+
+    monkeypatch.setattr(sf, "_daqp", Infeasible(sf._daqp))
+    res = sf.solve(u_nom, P, rows_for(3, box, depth=0.1))
+    assert not res.ok and np.all(res.u == 0.0)
+    assert res.reason == "DAQP: primal infeasible"
+
+
+def test_daqp_iteration_limit_fails_closed(setup):
+    """DAQP at its iteration cap has no primal-feasible iterate to certify: u = 0."""
+    _, kin, box, _ = setup
+    sf = make_filter(setup, max_iter=10)
+    rng = np.random.default_rng(5)
+    failed = 0
+    for _ in range(10):
+        P = cm.motion_regressor(kin.state(Q0 + rng.normal(scale=0.2, size=6)))
+        res = sf.solve(rng.uniform(-1, 1, 6) * sf.limits, P, rows_for(3, box, depth=rng.uniform(0.085, 0.12)))
+        if not res.ok:
+            failed += 1
+            assert np.all(res.u == 0.0) and res.reason == "DAQP: iteration limit reached"
+    assert failed > 0
+
+
 def test_non_finite_nominal_fails_closed(setup):
     _, kin, _, _ = setup
     sf = make_filter(setup)
@@ -180,14 +219,31 @@ def test_non_finite_nominal_fails_closed(setup):
     assert not res.ok and np.all(res.u == 0)
 
 
-def test_one_problem_is_reused(setup, monkeypatch):
-    """The OSQP problem is set up once; cycles only update it."""
+@pytest.mark.parametrize("solver", ["daqp", "osqp"])
+def test_one_problem_is_reused(setup, monkeypatch, solver):
+    """The QP is set up once; cycles only update it."""
     import osqp
 
     _, kin, box, _ = setup
-    sf = make_filter(setup)
+    sf = make_filter(setup, solver=solver)
     calls = []
     monkeypatch.setattr(osqp.OSQP, "setup", lambda *a, **k: calls.append(1))
+
+    class Counting:  # DAQP's Model type is immutable: count its set-ups from in front of it
+        def __init__(self, model):
+            self.model = model
+
+        def setup(self, *a, **k):
+            calls.append(1)
+            return self.model.setup(*a, **k)
+
+        def update(self, **data):
+            return self.model.update(**data)
+
+        def solve(self):
+            return self.model.solve()
+
+    monkeypatch.setattr(sf, "_daqp", Counting(sf._daqp))
     P = cm.motion_regressor(kin.state(Q0))
     for i in range(5):
         assert sf.solve(np.full(6, 0.01 * i), P, rows_for(i % 3, box)).ok
@@ -221,3 +277,94 @@ def test_truth_keeps_h_nonnegative_in_discrete_time(setup):
         assert res.ok
         assert res.constraints[0].h >= 0.0
         q = q + res.u * dt
+
+
+# --------------------------------------------------------------------------- the QP's own optimum
+
+
+def _reference_optimum(cp, sf, cfg, P, u_nom, rows):
+    """MATH.md §6's QP with 39 auxiliary variables per obstacle, solved by Clarabel (cvxpy)."""
+    u = cp.Variable(6)
+    cons = [u <= sf.limits, u >= -sf.limits]
+    lam, gamma = cfg.filter.lambda_m_per_px2, cfg.filter.gamma_per_s
+    for row in rows:
+        box = row.box
+        c = cbf.rate_coefficients(row.measurement, sf.y_xi, lam)
+        h = cbf.barrier(row.measurement, sf.y_xi, lam, cfg.filter.d_s_m)
+        W = cbf.W_matrix(c, P)
+        t = cp.Variable(39)
+        a, b = row.theta_hat - box.lo, row.theta_hat - box.hi
+        cons += [t >= cp.multiply(a, W @ u), t >= cp.multiply(b, W @ u),
+                 cbf.rate_row(c, row.theta_hat, P) @ u - cp.sum(t) >= -gamma * h]
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(u - u_nom)), cons)
+    prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+    assert prob.status == "optimal"
+    return np.asarray(u.value)
+
+
+def _random_instance(rng, cfg, kin, box, sf):
+    """A pose, a nominal command and 1–4 obstacles near the end effector's pixel, h >= 0
+    small (the filter matters most as h → 0), some with their own (sighting-like) box."""
+    from vscbf_service.intervals import IntervalArray
+
+    P = cm.motion_regressor(kin.state(Q0 + rng.normal(scale=0.3, size=6)))
+    u_nom = rng.uniform(-1, 1, 6) * sf.limits
+    rows = []
+    for i in range(int(rng.integers(1, 5))):
+        center = sf.y_xi + rng.normal(scale=60.0, size=2)
+        radius = float(rng.uniform(10.0, 60.0))
+        d2 = float(np.sum((center - sf.y_xi) ** 2))
+        h_target = float(rng.choice([rng.uniform(0.0, 1e-3), rng.uniform(0.0, 0.05)]))
+        min_depth = cfg.filter.d_s_m + h_target - cfg.filter.lambda_m_per_px2 * (d2 - radius**2)
+        if min_depth <= 0.02:
+            continue
+        meas = ObstacleMeasurement(center, radius, min_depth, min_depth + float(rng.uniform(0, 0.03)))
+        own = box
+        if rng.uniform() < 0.5:
+            w = box.hi - box.lo
+            own = IntervalArray(box.lo + rng.uniform(0, 0.4, 39) * w, box.hi - rng.uniform(0, 0.4, 39) * w)
+        theta_hat = own.lo + rng.uniform(size=39) * (own.hi - own.lo)
+        rows.append(ObstacleRow(f"o{i}", meas, theta_hat, own))
+    return P, u_nom, rows
+
+
+def test_filter_returns_the_qp_optimum_on_instances_with_active_rows(setup):
+    """|u − u*| <= 1e-3 |û| in >= 99 % of random instances whose optimum has an active row
+    (u* from Clarabel on MATH.md's 39-variable form), and u always meets every exact row.
+
+    The default backend (DAQP). OSQP at eps 1e-4 with polishing met it in 157 of 200 (44
+    of them scaled towards 0 by the certification): `vscbf bench control` reports both.
+    """
+    cp = pytest.importorskip("cvxpy")
+    cfg, kin, box, _ = setup
+    sf = make_filter(setup)
+    assert sf.solver == "daqp"
+    rng = np.random.default_rng(2024)
+    lam, gamma = cfg.filter.lambda_m_per_px2, cfg.filter.gamma_per_s
+    close, total, scaled = 0, 0, 0
+    while total < 200:
+        P, u_nom, rows = _random_instance(rng, cfg, kin, box, sf)
+        if not rows:
+            continue
+        res = sf.solve(u_nom, P, rows)
+        assert res.ok, res.reason
+        assert np.all(np.abs(res.u) <= sf.limits + 1e-12)
+        worst = []
+        for row in rows:
+            c = cbf.rate_coefficients(row.measurement, sf.y_xi, lam)
+            h = cbf.barrier(row.measurement, sf.y_xi, lam, cfg.filter.d_s_m)
+            assert h >= 0.0
+            # never outside the exact constraint set
+            assert cbf.worst_case_rate(c, P, row.box.lo, row.box.hi, res.u) >= -gamma * h - 1e-9
+            worst.append((c, h))
+        u_star = _reference_optimum(cp, sf, cfg, P, u_nom, rows)
+        active = any(
+            cbf.worst_case_rate(c, P, row.box.lo, row.box.hi, u_star) <= -gamma * h + 1e-6
+            for (c, h), row in zip(worst, rows, strict=True)
+        )
+        if not active:
+            continue
+        total += 1
+        scaled += res.scaled_by < 1.0
+        close += np.linalg.norm(res.u - u_star) <= 1e-3 * np.linalg.norm(u_nom)
+    assert close >= 0.99 * total, (close, total, scaled)

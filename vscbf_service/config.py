@@ -234,9 +234,14 @@ class FilterConfig:
     slack_weight: float = 1e4
     #: obstacle rows kept in the QP (more visible obstacles are refused)
     max_obstacles: int = 4
+    #: the QP backend: "daqp" (dual active set: the QP's optimum to rounding) or "osqp"
+    #: (ADMM to eps_abs/eps_rel, then polished)
+    solver: Literal["daqp", "osqp"] = "daqp"
+    #: OSQP's tolerances
     eps_abs: float = 1e-4
     eps_rel: float = 1e-4
-    #: OSQP iteration cap; an iterate that reaches it is checked and scaled like any other
+    #: iteration cap (OSQP: an iterate that reaches it is checked and scaled like any other;
+    #: DAQP: reaching it fails closed)
     max_iter: int = 500
 
     def _validate(self, ctx: _Context, key: str) -> None:

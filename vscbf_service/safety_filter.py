@@ -12,13 +12,16 @@ Modes:
   ``B_i = (‖2λ d‖ ‖Y_O(q, q̇_max, y_O)‖ / ᶜz + ‖Y_z,3(q, q̇_max)‖) ‖θ_hi − θ_lo‖``.
 - ``off``: û only (the rows are still evaluated, for telemetry).
 
-One OSQP problem, set up once with the sparsity of ``max_obstacles`` rows, is
-updated and warm started every cycle. A row whose bound is not met by u = 0
-(h_i < 0, or B_i > γ h_i in ``paper`` mode) gets a slack with a heavy weight, and
-the result says so. Every solution is checked against the exact rows before it is
-returned; a solution that misses them is scaled towards u = 0, which meets every
-row with h_i >= 0 (the exact rows are concave in u), and a solver failure gives
-u = 0 with the reason. Never a stale or unchecked command.
+One QP, set up once with room for ``max_obstacles`` rows, is updated and warm
+started every cycle, on DAQP (``filter.solver = "daqp"``, the default: a dual
+active-set method whose answer is the QP's optimum to rounding, warm started from
+the previous cycle's active set) or OSQP (``"osqp"``: ADMM to eps_abs/eps_rel, then
+polished). A row whose bound is not met by u = 0 (h_i < 0, or B_i > γ h_i in
+``paper`` mode) gets a slack with a heavy weight, and the result says so. Every
+solution is checked against the exact rows before it is returned; a solution that
+misses them is scaled towards u = 0, which meets every row with h_i >= 0 (the exact
+rows are concave in u), and a solver failure gives u = 0 with the reason. Never a
+stale or unchecked command.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import time
 from collections.abc import Sequence
 from typing import NamedTuple
 
+import daqp
 import numpy as np
 import osqp
 import scipy.sparse as sp
@@ -41,6 +45,28 @@ _N_TAU = N_ROW - 1  # rows of P that can be nonzero
 _INF = np.inf
 _CHECK_TOL = 1e-9  # [m/s] an exact row counts as met down to this margin
 _OSQP_EXTRA: dict[str, object] = {}
+#: DAQP's primal feasibility tolerance: far inside the certification's _CHECK_TOL
+_DAQP_PRIMAL_TOL = 1e-10
+_DAQP_INF = 1e30
+#: DAQP exit flags: 1 optimal; -1 infeasible, -2 cycling, -3 unbounded, -4 iteration
+#: limit, -5 non-convex, -6 overdetermined initial active set
+_DAQP_STATUS = {1: "solved", 2: "solved (soft)", -1: "primal infeasible", -2: "cycling",
+                -3: "unbounded", -4: "iteration limit reached", -5: "non-convex",
+                -6: "overdetermined initial active set"}
+
+
+class QPData(NamedTuple):
+    """One cycle's QP as the filter hands it to its backend, dense.
+
+    ``min ½ xᵀ P x + qᵀ x  s.t.  l <= A x <= u`` over x = [u (n), τ (12), slack (m)];
+    infinite bounds are ±inf. ``P`` is the full symmetric matrix.
+    """
+
+    P: np.ndarray
+    q: np.ndarray
+    A: np.ndarray
+    l: np.ndarray  # noqa: E741 - the QP literature's name
+    u: np.ndarray
 
 
 class ObstacleRow(NamedTuple):
@@ -182,22 +208,37 @@ class SafetyFilter:
         self._l[self._r_tau_plus] = 0.0
         self._l[self._r_slack], self._u[self._r_slack] = 0.0, 0.0
         A.data = self._A_dense[self._gather]
-        self._solver = osqp.OSQP()
-        try:
-            self._solver.setup(
-                P_csc, self._q, A, self._l, self._u,
-                eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
-                polishing=False, warm_starting=True, verbose=False,
-                # Check convergence and adapt ρ every 10 iterations (default 25 and
-                # automatic): measured on closed-loop instances, the median solve drops from
-                # 50 to 30 iterations and the 99th percentile from 175 to 120.
-                check_termination=10, adaptive_rho_interval=10,
-                **_OSQP_EXTRA,
-            )
-        except Exception as error:  # osqp raises ValueError and its own types
-            raise SolverError(f"OSQP setup failed: {error}") from error
+        self.solver = cfg.solver
         self._osqp_inf = float(osqp.constant("OSQP_INFTY"))
-        # An iterate that stopped at max_iter is still used: it is checked against the
+        self._solver = osqp.OSQP()
+        self._daqp = daqp.Model()
+        self._sense_cold = np.zeros(self.nc, dtype=np.intc)
+        try:
+            if self.solver == "osqp":
+                self._solver.setup(
+                    P_csc, self._q, A, self._l, self._u,
+                    eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
+                    # Polishing: from ADMM's active set, one KKT solve gives the optimum to
+                    # rounding whenever that set is right (without it, an answer that misses
+                    # an exact row by eps_abs is scaled towards 0, further from the optimum).
+                    polishing=True, warm_starting=True, verbose=False,
+                    # Check convergence and adapt ρ every 10 iterations (default 25 and
+                    # automatic): measured on closed-loop instances, the median solve drops from
+                    # 50 to 30 iterations and the 99th percentile from 175 to 120.
+                    check_termination=10, adaptive_rho_interval=10,
+                    **_OSQP_EXTRA,
+                )
+            else:
+                flag, _ = self._daqp.setup(
+                    self._P_dense, self._q, self._A_dense, np.minimum(self._u, _DAQP_INF),
+                    np.maximum(self._l, -_DAQP_INF), self._sense_cold,
+                )
+                if flag < 0:
+                    raise ValueError(f"exit flag {flag}")
+                self._daqp.settings = {"primal_tol": _DAQP_PRIMAL_TOL, "iter_limit": cfg.max_iter}
+        except Exception as error:  # osqp and daqp raise ValueError and their own types
+            raise SolverError(f"{self.solver.upper()} setup failed: {error}") from error
+        # An OSQP iterate that stopped at max_iter is still used: it is checked against the
         # exact rows below (and scaled towards 0 until it meets them) like any solution.
         # Infeasibility, non-convexity and the like fail closed.
         self._accepted_status = {
@@ -239,6 +280,51 @@ class SafetyFilter:
         res = self._solver.solve(raise_error=False)
         x = None if res.x is None else np.asarray(res.x)
         return int(res.info.status_val), str(res.info.status), int(res.info.iter), x
+
+    def _daqp_solve(self) -> tuple[bool, str, int, np.ndarray | None]:
+        """Update DAQP's workspace with this cycle's data and solve.
+
+        The workspace keeps the previous cycle's active set as the warm start; a warm start
+        that the new data makes unusable (cycling, an overdetermined set) is retried once
+        from scratch.
+        """
+        model = self._daqp
+        lower = np.maximum(self._l, -_DAQP_INF)
+        upper = np.minimum(self._u, _DAQP_INF)
+        model.update(H=self._P_dense, f=self._q, A=self._A_dense, bupper=upper, blower=lower)
+        x, _, flag, info = model.solve()
+        iterations = int(info["iterations"])
+        if flag < 0 and flag != -1:
+            model.update(sense=self._sense_cold)
+            x, _, flag, info = model.solve()
+            iterations += int(info["iterations"])
+        status = _DAQP_STATUS.get(int(flag), f"exit flag {flag}")
+        return flag == 1, status, iterations, (np.array(x) if flag == 1 else None)
+
+    def _backend_solve(self) -> tuple[bool, str, int, np.ndarray | None]:
+        """Solve the QP held in the dense arrays; (accepted, status, iterations, x)."""
+        if self.solver == "daqp":
+            return self._daqp_solve()
+        status_val, status, iterations, x = self._osqp_solve(self._A_dense[self._gather])
+        return status_val in self._accepted_status and x is not None, status, iterations, x
+
+    def last_qp(self) -> QPData:
+        """The QP of the last :meth:`solve` (copies), e.g. to replay it to other solvers."""
+        return QPData(self._P_dense.copy(), self._q.copy(), self._A_dense.copy(),
+                      self._l.copy(), self._u.copy())
+
+    def solve_qp(self, qp: QPData) -> tuple[bool, str, int, np.ndarray | None]:
+        """Solve a recorded QP on this filter's backend, warm started by its previous solve.
+
+        For benchmarks: the QP must have this filter's shape. Returns (accepted, status,
+        iterations, x); x is not certified here (:meth:`solve` does that).
+        """
+        self._P_dense[:] = qp.P
+        self._q[:] = qp.q
+        self._A_dense[:] = qp.A
+        self._l[:] = qp.l
+        self._u[:] = qp.u
+        return self._backend_solve()
 
     def constraint_data(
         self, P: np.ndarray, rows: Sequence[ObstacleRow]
@@ -319,13 +405,15 @@ class SafetyFilter:
         iu, itau = self._iu, self._itau
         uses_tau = self.mode == "exact" and k > 0
         # τ rows: τ >= ±P u while an exact row is present, else τ pinned to 0 (and the
-        # u coefficients zeroed, so the rows say 0 <= τ <= 0).
+        # u coefficients zeroed: the first set says 0 <= τ <= 0, the second is left free,
+        # so that no two rows are the same constraint, which an active-set method minds).
         Pd = self._P_dense
         if uses_tau:
             A[self._r_tau_minus, iu] = -P12
             A[self._r_tau_plus, iu] = P12
             upper[self._r_tau_minus] = _INF
             upper[self._r_tau_plus] = _INF
+            lower[self._r_tau_plus] = 0.0
             M = P12.T @ P12
             eps = 1.0 / max(1.0, float(np.trace(M)))
             Pd[iu, iu] = self._two_eye - eps * M
@@ -336,7 +424,8 @@ class SafetyFilter:
             A[self._r_tau_minus, iu] = 0.0
             A[self._r_tau_plus, iu] = 0.0
             upper[self._r_tau_minus] = 0.0
-            upper[self._r_tau_plus] = 0.0
+            lower[self._r_tau_plus] = -_INF
+            upper[self._r_tau_plus] = _INF
         A[self._r_cbf, iu] = 0.0
         A[self._r_cbf, itau] = 0.0
         lower[self._r_cbf] = -_INF
@@ -380,11 +469,12 @@ class SafetyFilter:
                 cols = self._islack.start + np.flatnonzero(needs)
                 A[cbf_rows[:k][needs], cols] = sigma
         self._q[iu] = -2.0 * u_nom
-        status_val, status, iterations, x = self._osqp_solve(A[self._gather])
-        if status_val not in self._accepted_status or x is None:
-            return self._fail(u_nom, rows, t0, f"OSQP: {status}", h=h, iterations=iterations)
+        accepted, status, iterations, x = self._backend_solve()
+        name = self.solver.upper()
+        if not accepted or x is None:
+            return self._fail(u_nom, rows, t0, f"{name}: {status}", h=h, iterations=iterations)
         if not np.isfinite(x).all():
-            return self._fail(u_nom, rows, t0, f"OSQP returned non-finite values ({status})", h=h)
+            return self._fail(u_nom, rows, t0, f"{name} returned non-finite values ({status})", h=h)
         u = np.minimum(np.maximum(x[iu], -lim), lim)
 
         # Certify against the exact rows. Row i needs g_i(u) >= f_i with g_i the worst-case
@@ -408,7 +498,8 @@ class SafetyFilter:
         margins = g if self.mode == "exact" else mode_lin @ u - mode_rhs
         # The slack reported is the shortfall of the returned u against the mode's row (the
         # QP's slack variable is only as accurate as the solver's iterate).
-        slack = np.maximum(-margins, 0.0)
+        # A shortfall within the certification's tolerance is rounding, not slack.
+        slack = np.where(margins < -_CHECK_TOL, -margins, 0.0)
         return self._report(u, u_nom, rows, h, margins, mode_rhs, slack, t0, status, iterations,
                             scaled_by)
 
