@@ -4,9 +4,17 @@ The workload is the real one: closed-loop kinematic trajectories (excitation, th
 servo) with three obstacles placed across the path so that their rows activate,
 repeated over seeded miscalibrated cameras until the requested number of cycles.
 Each cycle times the whole :meth:`ControlCore.step` (kinematics, four estimator
-updates, nominal controller, filter) and, inside it, the filter. On a subset of
-cycles the same QP is rebuilt with cvxpy and solved, side by side, for
-``speedup_vs_cvxpy``.
+updates, nominal controller, filter) and, inside it, the filter, and counts the
+cycles whose command the certification scaled towards 0 (``scaled_cycles``, with the
+smallest factor ``scale_min``). On a subset of cycles the same QP is rebuilt with
+cvxpy and solved, side by side, for ``speedup_vs_cvxpy``.
+
+Then the like-for-like comparison (:mod:`vscbf_service.qp_replay`): every cycle's QP,
+recorded once, is replayed in order to the filter's backends, to qpsolvers' proxqp,
+daqp, piqp and clarabel, and to cvxpy compiled once with parameters (DPP); the
+``solvers`` object has one entry per solver (``p50_us``, ``p99_us``,
+``iterations_p50``, ``max_distance`` from a reference optimum) and
+``speedup_vs_cvxpy_dpp`` compares cvxpy DPP with the filter's own backend.
 """
 
 from __future__ import annotations
@@ -22,7 +30,10 @@ import numpy as np
 from vscbf_service.config import VscbfConfig
 from vscbf_service.core import ControlCore
 from vscbf_service.kinematics import UR3Kinematics
-from vscbf_service.safety_filter import FilterResult, SafetyFilter
+from vscbf_service.safety_filter import FilterResult, QPData, SafetyFilter
+
+#: the qpsolvers backends of the replay
+REPLAY_BACKENDS = ("proxqp", "daqp", "piqp", "clarabel")
 
 
 def _cvxpy_solve(sf: SafetyFilter, u_nom: np.ndarray, P: np.ndarray, rows: Any) -> float:
@@ -51,9 +62,13 @@ def _cvxpy_solve(sf: SafetyFilter, u_nom: np.ndarray, P: np.ndarray, rows: Any) 
 
 
 def bench_control(
-    cfg: VscbfConfig, cycles: int = 10_000, cvxpy_every: int = 10, seed: int = 0
+    cfg: VscbfConfig, cycles: int = 10_000, cvxpy_every: int = 10, seed: int = 0,
+    replay_cycles: int | None = None,
 ) -> dict[str, Any]:
-    """Time ``cycles`` full control cycles of closed-loop runs; see the module doc."""
+    """Time ``cycles`` full control cycles of closed-loop runs; see the module doc.
+
+    ``replay_cycles`` limits the replay to the first so many recorded QPs (all by default).
+    """
     from sim.kinematic import default_scenario, measure, place_obstacles_on_path
     from vscbf_service.excitation import excitation_command
 
@@ -66,6 +81,8 @@ def bench_control(
     cvx_paired: list[float] = []
     visible: list[int] = []
     active: list[int] = []
+    scales: list[float] = []
+    qps: list[QPData] = []
     failed = 0
     trials = 0
     try:
@@ -87,10 +104,12 @@ def bench_control(
 
         def capture(
             u_nom: np.ndarray, P: np.ndarray, rows: Any,
-            _orig: Any = original, _store: dict[str, Any] = captured,
+            _orig: Any = original, _store: dict[str, Any] = captured, _sf: SafetyFilter = sf,
         ) -> FilterResult:
             _store["args"] = (u_nom.copy(), P.copy(), list(rows))
-            return _orig(u_nom, P, rows)
+            result = _orig(u_nom, P, rows)
+            _store["qp"] = _sf.last_qp()
+            return result
 
         sf.solve = capture  # type: ignore[method-assign]
         q = scenario.q0.copy()
@@ -114,6 +133,8 @@ def bench_control(
             visible.append(len(step.constraints))
             active.append(sum(c.active for c in step.constraints))
             failed += not step.ok
+            scales.append(step.scaled_by)
+            qps.append(captured["qp"])
             if have_cvxpy and len(cycle_s) % cvxpy_every == 0 and step.constraints:
                 u_nom, P, rows = captured["args"]
                 t1 = time.perf_counter()
@@ -128,6 +149,8 @@ def bench_control(
         return float(np.percentile(values, p) * 1e6) if values else math.nan
 
     vis = np.array(visible)
+    sc = np.array(scales)
+    replay = _replay(cfg, qps[:replay_cycles], np.array(active[: len(qps)])[:replay_cycles] > 0)
     return {
         "cycles": len(cycle_s),
         "trajectories": trials,
@@ -145,6 +168,65 @@ def bench_control(
         "cycles_with_3_obstacles": int(np.sum(vis >= 3)),
         "cycles_with_active_row": int(np.sum(np.array(active) > 0)),
         "failed_cycles": failed,
+        "scaled_cycles": int(np.sum(sc < 1.0)),
+        "scale_min": float(sc.min()) if sc.size else math.nan,
+        "solver": cfg.filter.solver,
+        **replay,
         "python": platform.python_version(),
         "machine": platform.machine(),
     }
+
+
+def _replay(cfg: VscbfConfig, qps: list[QPData], active: np.ndarray) -> dict[str, Any]:
+    """Replay the recorded QPs to every solver (see :mod:`vscbf_service.qp_replay`)."""
+    import importlib.util
+
+    from vscbf_service import qp_replay as rp
+
+    if not qps:
+        return {}
+    kin_nq = 6
+    limits = np.array(cfg.robot.operating_speed_limits_rad_s)
+    y_xi = np.array(cfg.camera.end_effector_px)
+    from vscbf_service import camera_model as cm
+
+    box = cm.theta_box(cfg.camera.bounds, cfg.workspace.point_box_m)
+
+    def fresh(solver: str) -> SafetyFilter:
+        fcfg = dataclasses.replace(cfg.filter, mode="exact", solver=solver)  # type: ignore[arg-type]
+        return SafetyFilter(fcfg, box, limits, y_xi, kin_nq)
+
+    refs = [rp.reference_optimum(qp) for qp in qps]
+    entries: dict[str, rp.ReplayEntry] = {
+        "vscbf": rp.replay_filter(fresh(cfg.filter.solver), qps, refs),
+    }
+    other = "osqp" if cfg.filter.solver == "daqp" else "daqp"
+    entries[f"vscbf_{other}"] = rp.replay_filter(fresh(other), qps, refs)
+    missing = []
+    for name in REPLAY_BACKENDS:
+        module = {"proxqp": "proxsuite"}.get(name, name)
+        if importlib.util.find_spec("qpsolvers") is None or importlib.util.find_spec(module) is None:
+            missing.append(name)
+            continue
+        entries[name] = rp.replay_qpsolvers(name, qps, refs, kin_nq)
+    out: dict[str, Any] = {}
+    if importlib.util.find_spec("cvxpy") is not None:
+        dpp, own = rp.replay_cvxpy_dpp(fresh("osqp"), qps, refs)
+        entries["cvxpy_dpp"] = dpp
+        out["cvxpy_dpp_p50_us"] = float(np.median(dpp.times_s) * 1e6)
+        out["cvxpy_dpp_osqp_p50_us"] = float(np.nanmedian(own) * 1e6)
+    solvers = {name: e.summary(active) for name, e in entries.items()}
+    ours = solvers["vscbf"]["p50_us"]
+    if "cvxpy_dpp" in solvers:
+        out["speedup_vs_cvxpy_dpp"] = solvers["cvxpy_dpp"]["p50_us"] / ours
+    others = {k: v for k, v in solvers.items() if k not in ("vscbf", "cvxpy_dpp")}
+    fastest = min(others, key=lambda k: others[k]["p50_us"])
+    out.update({
+        "replayed_qps": len(qps),
+        "replayed_qps_with_active_row": int(active.sum()),
+        "fastest_other_backend": fastest,
+        "vscbf_p50_over_fastest_other": ours / others[fastest]["p50_us"],
+        "solvers": solvers,
+        "solvers_missing": missing,
+    })
+    return out

@@ -68,7 +68,8 @@ def _cmd_bench_control(args: argparse.Namespace) -> int:
     from vscbf_service.bench import bench_control
     from vscbf_service.config import load_config
 
-    print(_dump(bench_control(load_config(args.config), cycles=args.cycles, seed=args.seed)))
+    print(_dump(bench_control(load_config(args.config), cycles=args.cycles, seed=args.seed,
+                              replay_cycles=args.replay_cycles)))
     return 0
 
 
@@ -111,6 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--config", help="configuration file (default config/core.toml)")
     ctl.add_argument("--cycles", type=int, default=10_000)
     ctl.add_argument("--seed", type=int, default=0)
+    ctl.add_argument("--replay-cycles", type=int, default=None,
+                     help="replay only the first N recorded QPs to the other solvers (default all)")
     ctl.set_defaults(func=_cmd_bench_control)
     svc = bench_sub.add_parser(
         "service", help="the service loop: frame-to-speedj latency and the highest camera rate without drops"

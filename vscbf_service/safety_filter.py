@@ -281,30 +281,32 @@ class SafetyFilter:
         x = None if res.x is None else np.asarray(res.x)
         return int(res.info.status_val), str(res.info.status), int(res.info.iter), x
 
-    def _daqp_solve(self) -> tuple[bool, str, int, np.ndarray | None]:
-        """Update DAQP's workspace with this cycle's data and solve.
+    def _daqp_solve(
+        self, P: np.ndarray, q: np.ndarray, A: np.ndarray, lower: np.ndarray, upper: np.ndarray
+    ) -> tuple[bool, str, int, np.ndarray | None]:
+        """Update DAQP's workspace with a cycle's data and solve.
 
         The workspace keeps the previous cycle's active set as the warm start; a warm start
         that the new data makes unusable (cycling, an overdetermined set) is retried once
         from scratch.
         """
         model = self._daqp
-        lower = np.maximum(self._l, -_DAQP_INF)
-        upper = np.minimum(self._u, _DAQP_INF)
-        model.update(H=self._P_dense, f=self._q, A=self._A_dense, bupper=upper, blower=lower)
+        model.update(H=P, f=q, A=A, bupper=np.minimum(upper, _DAQP_INF),
+                     blower=np.maximum(lower, -_DAQP_INF))
         x, _, flag, info = model.solve()
         iterations = int(info["iterations"])
         if flag < 0 and flag != -1:
             model.update(sense=self._sense_cold)
             x, _, flag, info = model.solve()
             iterations += int(info["iterations"])
-        status = _DAQP_STATUS.get(int(flag), f"exit flag {flag}")
-        return flag == 1, status, iterations, (np.array(x) if flag == 1 else None)
+        if flag != 1:
+            return False, _DAQP_STATUS.get(int(flag), f"exit flag {flag}"), iterations, None
+        return True, "solved", iterations, x
 
     def _backend_solve(self) -> tuple[bool, str, int, np.ndarray | None]:
         """Solve the QP held in the dense arrays; (accepted, status, iterations, x)."""
         if self.solver == "daqp":
-            return self._daqp_solve()
+            return self._daqp_solve(self._P_dense, self._q, self._A_dense, self._l, self._u)
         status_val, status, iterations, x = self._osqp_solve(self._A_dense[self._gather])
         return status_val in self._accepted_status and x is not None, status, iterations, x
 
@@ -319,6 +321,8 @@ class SafetyFilter:
         For benchmarks: the QP must have this filter's shape. Returns (accepted, status,
         iterations, x); x is not certified here (:meth:`solve` does that).
         """
+        if self.solver == "daqp":
+            return self._daqp_solve(qp.P, qp.q, qp.A, qp.l, qp.u)
         self._P_dense[:] = qp.P
         self._q[:] = qp.q
         self._A_dense[:] = qp.A
