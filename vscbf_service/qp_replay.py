@@ -145,7 +145,7 @@ def replay_filter(sf: SafetyFilter, qps: Sequence[QPData], refs: Sequence[np.nda
         t0 = time.perf_counter()
         ok, _, iterations, x = sf.solve_qp(qp)
         times.append(time.perf_counter() - t0)
-        its.append(iterations)
+        its.append(float(iterations))
         fails += not ok
         dist.append(_distance(x, ref, sf.n))
     return ReplayEntry(times, its, dist, fails)
