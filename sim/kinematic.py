@@ -13,6 +13,7 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -20,6 +21,7 @@ from vscbf_service import camera_model as cm
 from vscbf_service.cbf import ObstacleMeasurement
 from vscbf_service.config import CameraBoundsConfig, VscbfConfig
 from vscbf_service.core import ControlCore, ControlStep, PointMeasurement
+from vscbf_service.estimator import ServoEffect
 from vscbf_service.excitation import excitation_command
 from vscbf_service.kinematics import UR3Kinematics
 
@@ -77,6 +79,8 @@ class KinematicRun:
     slack: list[float] = field(default_factory=list)
     ok: list[bool] = field(default_factory=list)
     cycle_s: list[float] = field(default_factory=list)
+    #: per servo cycle: the servo term's weight in the target estimator's update
+    servo_effect: list[ServoEffect] = field(default_factory=list)
     time_to_goal_s: float = math.inf
     final_theta_rel_err: float = math.nan
 
@@ -99,12 +103,22 @@ class KinematicRun:
             "slack_cycles": int(sum(s > 1e-9 for s in self.slack)),
             "failed_cycles": int(sum(not ok for ok in self.ok)),
             "cycle_p50_us": float(np.median(self.cycle_s) * 1e6) if self.cycle_s else math.nan,
+            "servo_of_rhs_median": _nan_stat(np.median, [e.of_rhs for e in self.servo_effect]),
+            "servo_of_rhs_max": _nan_stat(np.max, [e.of_rhs for e in self.servo_effect]),
+            "servo_damping_median": _nan_stat(np.median, [e.damping for e in self.servo_effect]),
         }
 
     def theta_error_at_phase_end(self, phase: str) -> float:
         """θ̂'s relative error at the last cycle of ``phase``."""
         idx = [i for i, p in enumerate(self.phase) if p == phase]
         return self.theta_rel_err[idx[-1]] if idx else math.nan
+
+
+def _nan_stat(fn: Any, values: Sequence[float]) -> float:
+    """``fn`` over the finite values (nan if there are none)."""
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    return float(fn(v)) if v.size else math.nan
 
 
 def measure(
@@ -184,6 +198,9 @@ def run_kinematic(
         run.theta_rel_err.append(err)
         run.slack.append(step.slack)
         run.ok.append(step.ok)
+        effect = core.target.servo_effect() if phase == "servo" and core.target is not None else None
+        if effect is not None:
+            run.servo_effect.append(effect)
         if not excite and dy < goal_px:
             settled += 1
             if math.isinf(run.time_to_goal_s):
@@ -287,38 +304,70 @@ def proof_cameras(n_seeds: int = 24, n_corners: int = 32) -> list[tuple[str, int
 
 
 def proof_sweep(
-    cfg: VscbfConfig, cameras: Sequence[tuple[str, int]], kinematics: UR3Kinematics | None = None
+    cfg: VscbfConfig, cameras: Sequence[tuple[str, int]], kinematics: UR3Kinematics | None = None,
+    *, compare_servo_term: bool = False, modes: Sequence[str] = ("exact", "paper", "off"),
 ) -> dict[str, object]:
-    """Run the kinematic proof (exact, paper, off) for each camera; aggregate the figures."""
+    """Run the kinematic proof (``modes``) for each camera; aggregate the figures.
+
+    With ``compare_servo_term``, ``exact`` also runs with the target estimator's servo
+    term off (``estimator.servo_term = false``: the memory's projected least-squares fit
+    alone), reported as ``exact_noservo_*`` beside ``exact_*``.
+    """
     kin = kinematics if kinematics is not None else UR3Kinematics(cfg.robot.flange_frame)
+    no_servo = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, servo_term=False))
+    keys = ("final_pixel_error_px", "time_to_goal_s", "min_h", "theta_rel_err_final",
+            "servo_of_rhs_median", "servo_of_rhs_max", "servo_damping_median")
     rows = []
     for kind, k in cameras:
         cam = (sample_camera(cfg.camera.bounds, np.random.default_rng(k)) if kind == "seed"
                else corner_camera(cfg.camera.bounds, k))
         scenario = scenario_for_camera(cfg, cam, kinematics=kin)
-        runs = {m: run_kinematic(cfg, scenario, mode=m, kinematics=kin) for m in ("exact", "paper", "off")}
+        runs = {m: run_kinematic(cfg, scenario, mode=m, kinematics=kin) for m in modes}
+        if compare_servo_term:
+            runs["exact_noservo"] = run_kinematic(no_servo, scenario, mode="exact", kinematics=kin)
         rows.append({
             "camera": f"{kind}{k}",
-            **{f"{m}_{key}": runs[m].summary()[key] for m in runs
-               for key in ("final_pixel_error_px", "time_to_goal_s", "min_h", "theta_rel_err_final")},
+            **{f"{m}_{key}": runs[m].summary()[key] for m in runs for key in keys},
         })
 
     def arr(key: str) -> np.ndarray:
         return np.array([r[key] for r in rows], dtype=float)
 
-    exact_t, paper_t = arr("exact_time_to_goal_s"), arr("paper_time_to_goal_s")
-    return {
-        "cameras": len(rows),
-        "exact_converged": int(np.sum(arr("exact_final_pixel_error_px") < 0.5)),
-        "exact_theta_below_1pct": int(np.sum(arr("exact_theta_rel_err_final") < 0.01)),
-        "exact_theta_rel_err_max": float(arr("exact_theta_rel_err_final").max()),
-        "exact_min_h": float(arr("exact_min_h").min()),
-        "exact_h_negative": int(np.sum(arr("exact_min_h") < 0)),
-        "off_h_negative": int(np.sum(arr("off_min_h") < 0)),
-        "paper_reached_goal": int(np.sum(np.isfinite(paper_t))),
-        "exact_no_later_than_paper": int(np.sum(exact_t <= paper_t)),
-        "exact_time_to_goal_median_s": float(np.median(exact_t)),
-        "off_time_to_goal_median_s": float(np.median(arr("off_time_to_goal_s"))),
-        "paper_time_to_goal_median_s": float(np.median(paper_t)),
-        "rows": rows,
-    }
+    out: dict[str, object] = {"cameras": len(rows)}
+    if "exact" in modes:
+        out.update({
+            "exact_converged": int(np.sum(arr("exact_final_pixel_error_px") < 0.5)),
+            "exact_theta_below_1pct": int(np.sum(arr("exact_theta_rel_err_final") < 0.01)),
+            "exact_theta_rel_err_max": float(arr("exact_theta_rel_err_final").max()),
+            "exact_min_h": float(arr("exact_min_h").min()),
+            "exact_h_negative": int(np.sum(arr("exact_min_h") < 0)),
+            "exact_time_to_goal_median_s": float(np.median(arr("exact_time_to_goal_s"))),
+            "exact_servo_of_rhs_median": float(np.nanmedian(arr("exact_servo_of_rhs_median"))),
+            "exact_servo_of_rhs_max": float(np.nanmax(arr("exact_servo_of_rhs_max"))),
+            "exact_servo_damping_median": float(np.nanmedian(arr("exact_servo_damping_median"))),
+        })
+    if "off" in modes:
+        out["off_h_negative"] = int(np.sum(arr("off_min_h") < 0))
+        out["off_time_to_goal_median_s"] = float(np.median(arr("off_time_to_goal_s")))
+    if "paper" in modes:
+        paper_t = arr("paper_time_to_goal_s")
+        out["paper_reached_goal"] = int(np.sum(np.isfinite(paper_t)))
+        out["paper_time_to_goal_median_s"] = float(np.median(paper_t))
+        if "exact" in modes:
+            out["exact_no_later_than_paper"] = int(np.sum(arr("exact_time_to_goal_s") <= paper_t))
+    if compare_servo_term:
+        t_on, t_off = arr("exact_time_to_goal_s"), arr("exact_noservo_time_to_goal_s")
+        both = np.isfinite(t_on) & np.isfinite(t_off)
+        out.update({
+            "exact_noservo_converged": int(np.sum(arr("exact_noservo_final_pixel_error_px") < 0.5)),
+            "exact_noservo_time_to_goal_median_s": float(np.median(t_off)),
+            "exact_noservo_theta_rel_err_max": float(arr("exact_noservo_theta_rel_err_final").max()),
+            "exact_noservo_min_h": float(arr("exact_noservo_min_h").min()),
+            "servo_term_faster": int(np.sum(t_on[both] < t_off[both])),
+            "servo_term_slower": int(np.sum(t_on[both] > t_off[both])),
+            "servo_term_time_to_goal_change_max_s": (
+                float(np.max(np.abs(t_on[both] - t_off[both]))) if both.any() else math.nan
+            ),
+        })
+    out["rows"] = rows
+    return out

@@ -42,6 +42,20 @@ def test_bench_control_prints_one_json_object():
         assert isinstance(data[key], float) and data[key] > 0
     assert data["cycles"] == 400
     assert data["failed_cycles"] == 0
+    # the certification's scaling, counted (DAQP returns the optimum: none expected)
+    assert data["scaled_cycles"] == 0 and data["scale_min"] == 1.0
+    # the like-for-like replay: every cycle's QP, to every solver
+    assert data["replayed_qps"] == 400 and data["solvers_missing"] == []
+    assert isinstance(data["speedup_vs_cvxpy_dpp"], float) and data["speedup_vs_cvxpy_dpp"] > 0
+    for name in ("vscbf", "vscbf_osqp", "proxqp", "daqp", "piqp", "clarabel", "cvxpy_dpp"):
+        entry = data["solvers"][name]
+        for key in ("p50_us", "p99_us", "iterations_p50", "max_distance"):
+            assert key in entry, (name, key)
+        assert entry["p50_us"] > 0 and entry["failures"] == 0
+    # at equal accuracy: the active-set answers agree with the reference to ~1e-8 rad/s
+    assert data["solvers"]["vscbf"]["max_distance"] < 1e-6
+    assert data["solvers"]["daqp"]["max_distance"] < 1e-6
+    assert data["fastest_other_backend"] in data["solvers"]
 
 
 def test_bad_config_is_a_clear_error(tmp_path, capsys):

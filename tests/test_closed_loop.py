@@ -108,3 +108,17 @@ def test_truth_is_really_miscalibrated():
     for kind, k in FAST:
         cam = camera(kind, k)
         assert abs(cam.fx_px - nominal.fx_px) > 1.0 or abs(cam.cx_px - nominal.cx_px) > 1.0
+
+
+def test_sweep_compares_the_servo_term():
+    """`vscbf demo kinematic --sweep --compare-servo-term` in short: one camera, both ways."""
+    from sim.kinematic import proof_sweep
+
+    out = proof_sweep(CFG, [("seed", 0)], KIN, compare_servo_term=True, modes=("exact",))
+    assert out["cameras"] == 1
+    row = out["rows"][0]
+    assert row["exact_final_pixel_error_px"] < 0.5 and row["exact_noservo_final_pixel_error_px"] < 0.5
+    # with the default gains the servo term is a tiny part of the update (README)
+    assert 0.0 < out["exact_servo_of_rhs_max"] < 1e-5
+    assert out["exact_servo_damping_median"] < 0.1
+    assert out["servo_term_faster"] + out["servo_term_slower"] <= 1

@@ -163,3 +163,33 @@ def test_core_step_with_default_gains_is_the_discrete_law():
         M = np.diag(est.gamma) + dt * H
         assert np.linalg.norm(residual) <= 1e-14 * np.linalg.norm(M, 2) * np.linalg.norm(after) / dt
     assert checked >= 10
+
+
+def test_servo_term_off_leaves_the_memory_fit_alone():
+    """estimator.servo_term = false: the target's update is the memory term's alone (the
+    same as an update without g), while with the default the servo term changes θ̂."""
+    import copy
+
+    from vscbf_service import camera_model as cm
+
+    cfg = load_config()
+    off = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, servo_term=False))
+    sc = default_scenario(cfg, 0, with_obstacles=False)
+    for config, with_servo in ((off, False), (cfg, True)):
+        core = ControlCore(config)
+        q = sc.q0.copy()
+        differs = 0
+        for _ in range(20):
+            target, _, _, _ = measure(sc, core.kin, q, core.image_size_px)
+            twin = copy.deepcopy(core.target)
+            step = core.step(q, 1 / 30, target, {}, y_d_px=sc.y_d_px)
+            if twin is not None:
+                twin.update(cm.regressor_row(core.kin.state(q)), target.y_px, target.depth_m, 1 / 30)
+                if with_servo:
+                    differs += not np.array_equal(twin.theta, core.target.theta)
+                else:
+                    np.testing.assert_array_equal(twin.theta, core.target.theta)
+                    assert core.target.servo_effect() is None
+            q = q + step.u / 30
+        if with_servo:
+            assert differs >= 10

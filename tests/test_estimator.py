@@ -619,3 +619,24 @@ def test_step_factor_backward_error_is_at_rounding_level():
             worst = max(worst, backward)
     assert max(conds) > 1e11  # the ill-conditioned case the factorisation is for
     assert worst < 1e-14, worst
+
+
+def test_servo_effect_shows_the_memory_damping_the_servo_term():
+    """With no memory term (K = 0) the servo term makes the whole step (damping 1); with the
+    configured K and a full memory, the implicit step lets through only a small part of it
+    (the estimate stays at the memory's projected least-squares fit)."""
+    est, (r, y, z), g, _ = _servo_state(0, np.zeros((3, 3)), gamma=1.0, B_scale=1e-6)
+    assert est.servo_effect() is None
+    est.update(r, y, z, 1 / 30, servo_term=g)
+    alone = est.servo_effect()
+    assert alone is not None
+    assert alone.damping == pytest.approx(1.0, rel=1e-12)
+    assert alone.of_step == pytest.approx(1.0, rel=1e-9)
+    K = gain_matrix(CFG.estimator.K)
+    est, (r, y, z), g, _ = _servo_state(0, K, gamma=CFG.estimator.gamma, B_scale=1e-6)
+    est.update(r, y, z, 1 / 30, servo_term=g)
+    damped = est.servo_effect()
+    assert damped is not None and damped.damping < 1e-2
+    assert 0.0 < damped.of_rhs < 1e-3
+    est.update(r, y, z, 1 / 30)  # no servo term: nothing to report
+    assert est.servo_effect() is None

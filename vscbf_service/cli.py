@@ -26,7 +26,9 @@ def _cmd_demo_kinematic(args: argparse.Namespace) -> int:
     if args.sweep:
         from sim.kinematic import proof_cameras, proof_sweep
 
-        result = proof_sweep(cfg, proof_cameras(args.sweep_seeds, args.sweep_corners))
+        sweep_modes = ("exact", "paper", "off") if args.mode == "all" else (args.mode,)
+        result = proof_sweep(cfg, proof_cameras(args.sweep_seeds, args.sweep_corners),
+                             compare_servo_term=args.compare_servo_term, modes=sweep_modes)
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "sweep.json").write_text(_dump(result))
@@ -104,6 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="run the proof over many cameras of the box and print the aggregate")
     kin.add_argument("--sweep-seeds", type=int, default=24, help="random cameras in the sweep")
     kin.add_argument("--sweep-corners", type=int, default=32, help="box corners in the sweep")
+    kin.add_argument("--compare-servo-term", action="store_true",
+                     help="sweep: also run exact with the estimator's servo term off")
     kin.set_defaults(func=_cmd_demo_kinematic)
 
     bench = sub.add_parser("bench", help="benchmarks (print one JSON object)")

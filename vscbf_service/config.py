@@ -202,6 +202,9 @@ class EstimatorConfig:
     scaling: Literal["box", "none"] = "box"
     #: a pose must bring at least this much new information (leverage) to enter the memory
     min_leverage: float = 0.05
+    #: the servo term (1/ᶜz) Γ⁻¹ YᵀBΔy of (27b) in the target's estimator; false leaves the
+    #: memory term alone (a projected least-squares fit), for comparisons
+    servo_term: bool = True
 
     def _validate(self, ctx: _Context, key: str) -> None:
         if self.memory_size < 20:

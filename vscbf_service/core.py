@@ -187,7 +187,8 @@ class ControlCore:
             g = None
             if y_d_px is not None:
                 dy = y - np.asarray(y_d_px, dtype=float)
-                g = servo_term(P, qdot_prev, y, self.B, dy, target.depth_m)
+                if self.cfg.estimator.servo_term:
+                    g = servo_term(P, qdot_prev, y, self.B, dy, target.depth_m)
             target_status = self.target.update_checked(r, y, float(target.depth_m), dt_s, g)
         obstacle_status: dict[str, EstimatorStatus] = {}
         rows = []

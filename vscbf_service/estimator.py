@@ -72,6 +72,21 @@ class EstimatorStatus(NamedTuple):
     accepted: bool
 
 
+class ServoEffect(NamedTuple):
+    """The servo term (1/ᶜz) YᵀBΔy in one update of the target's estimator.
+
+    ``of_rhs``: dt‖g‖ / ‖Γθ̂ + dt(b + g)‖, its share of the update's right-hand side;
+    ``damping``: ‖dt (Γ + dt H)⁻¹ g‖_Γ / ‖dt Γ⁻¹ g‖_Γ, how much of the step it would make
+    on its own the memory lets through (1: all, as with an empty memory);
+    ``of_step``: ‖dt (Γ + dt H)⁻¹ g‖_Γ / ‖θ⁺ − θ̂‖_Γ, beside the whole step (before the
+    projection; large once θ̂ sits at the memory's fit and the steps are tiny).
+    """
+
+    of_rhs: float
+    damping: float
+    of_step: float
+
+
 def check_measurement(y_px: np.ndarray, depth_m: float, size_px: tuple[int, int], what: str) -> np.ndarray:
     """Validate a pixel and a depth; raise :class:`MeasurementError` if unusable."""
     y = y_px if isinstance(y_px, np.ndarray) and y_px.dtype == np.float64 else np.asarray(y_px, dtype=float)
@@ -223,6 +238,9 @@ class AdaptiveEstimator:
         self.image_size_px = image_size_px
         self._step_cache: tuple[int, float, np.ndarray] | None = None
         self._data_cache: tuple[int, np.ndarray] | None = None
+        self._last_step: (
+            tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, float, np.ndarray] | None
+        ) = None
         self._residual_cache: tuple[int, np.ndarray, np.ndarray] | None = None
         self._last_accepted = False
 
@@ -270,6 +288,12 @@ class AdaptiveEstimator:
 
         Uses the memory as it is now (:meth:`update` offers the cycle's sample first).
         """
+        return self._proximal(dt_s, servo_term)[0]
+
+    def _proximal(
+        self, dt_s: float, servo_term: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(θ⁺ before the projection, the factor L, the right-hand side)."""
         L = self.step_factor(dt_s)
         version = self.memory.version
         cache = self._data_cache
@@ -281,7 +305,7 @@ class AdaptiveEstimator:
         theta, info = _potrs(L, rhs, lower=1)
         if info != 0:  # pragma: no cover - LAPACK refuses only malformed arguments
             raise ValueError(f"{self.name}: dpotrs failed with info {info}")
-        return theta
+        return theta, L, rhs
 
     # -- one cycle ----------------------------------------------------------------------
 
@@ -324,10 +348,33 @@ class AdaptiveEstimator:
         """:meth:`update` for inputs the caller has already validated (the control core)."""
         s = np.array([depth_m * y[0], depth_m * y[1], depth_m])
         accepted = self.memory.offer(r, s)
-        theta = self.proximal_step(dt_s, servo_term)
+        theta, L, rhs = self._proximal(dt_s, servo_term)
+        self._last_step = (L, self.theta, theta, servo_term, dt_s, rhs)
         self.theta = np.minimum(np.maximum(theta, self.box.lo), self.box.hi)
         self._last_accepted = accepted
         return self.status()
+
+    def servo_effect(self) -> ServoEffect | None:
+        """The servo term's weight in the last update (None if it had none).
+
+        See :class:`ServoEffect`; computed on demand from the last step's factor.
+        """
+        if self._last_step is None:
+            return None
+        L, before, after, g, dt, rhs = self._last_step
+        if g is None:
+            return None
+        part, _ = _potrs(L, dt * g, lower=1)
+        sqrt_gamma = np.sqrt(self.gamma)
+        whole = float(np.linalg.norm(sqrt_gamma * (after - before)))
+        alone = float(np.linalg.norm(sqrt_gamma * (dt * g / self.gamma)))
+        moved = float(np.linalg.norm(sqrt_gamma * part))
+        size = float(np.linalg.norm(rhs))
+        return ServoEffect(
+            of_rhs=float(dt * np.linalg.norm(g)) / size if size > 0.0 else math.nan,
+            damping=moved / alone if alone > 0.0 else math.nan,
+            of_step=moved / whole if whole > 0.0 else math.nan,
+        )
 
     def status(self) -> EstimatorStatus:
         """The estimator's report at the current θ̂."""
