@@ -86,7 +86,8 @@ def test_exact_no_later_than_paper_over_the_sweep():
 
     Not in every case: `paper`'s bound is out of reach whenever an obstacle is visible,
     so it flees along ĝ at once, and a flight that takes the obstacle out of view early
-    can beat `exact`'s sliding along its (sound, tighter) boundary. Measured: 54 of 56.
+    can beat `exact`'s sliding along its (sound, tighter) boundary. Measured: 55 of 56
+    (54 before issue 12).
     """
     wins = [
         runs(kind, k)["exact"].time_to_goal_s <= runs(kind, k)["paper"].time_to_goal_s for kind, k in _ALL
