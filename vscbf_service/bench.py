@@ -219,6 +219,11 @@ def _replay(cfg: VscbfConfig, qps: list[QPData], active: np.ndarray) -> dict[str
     ours = solvers["vscbf"]["p50_us"]
     if "cvxpy_dpp" in solvers:
         out["speedup_vs_cvxpy_dpp"] = solvers["cvxpy_dpp"]["p50_us"] / ours
+        # the same solver on both sides (OSQP, the same settings): cvxpy's own overhead
+        out["speedup_vs_cvxpy_dpp_same_solver"] = (
+            solvers["cvxpy_dpp"]["p50_us"] / solvers["vscbf_osqp"]["p50_us"]
+            if "vscbf_osqp" in solvers else math.nan
+        )
     others = {k: v for k, v in solvers.items() if k not in ("vscbf", "cvxpy_dpp")}
     fastest = min(others, key=lambda k: others[k]["p50_us"])
     out.update({
