@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from sim.kinematic import Q_START, default_scenario, measure
-from vscbf_service.cbf import ObstacleMeasurement
 from vscbf_service.config import load_config
-from vscbf_service.core import ControlCore, PointMeasurement
+from vscbf_service.control.cbf import ObstacleMeasurement
+from vscbf_service.control.core import ControlCore, PointMeasurement
 from vscbf_service.errors import MeasurementError, VscbfError
 
 
@@ -71,7 +71,7 @@ def test_bad_time_step_raises(primed):
 def test_sighting_box_contains_the_truth_for_any_camera_in_the_box():
     """The obstacle box refined at first sighting is sound: it holds the true θ_O."""
     from sim.kinematic import corner_camera, sample_camera
-    from vscbf_service import camera_model as cm
+    from vscbf_service.control import camera_model as cm
 
     cfg = load_config()
     core = ControlCore(cfg)
@@ -107,7 +107,7 @@ def _servo_cycles(cfg, cycles: int = 6):
     g = (1/ᶜz) Y(q, q̇_prev, y)ᵀ B Δy is built from camera_model.Y, with q̇_prev the command
     of the cycle before (the velocity the robot applied), independently of the core.
     """
-    from vscbf_service import camera_model as cm
+    from vscbf_service.control import camera_model as cm
 
     core = ControlCore(cfg)
     sc = default_scenario(cfg, 0, with_obstacles=False)
@@ -170,7 +170,7 @@ def test_servo_term_off_leaves_the_memory_fit_alone():
     same as an update without g), while with the default the servo term changes θ̂."""
     import copy
 
-    from vscbf_service import camera_model as cm
+    from vscbf_service.control import camera_model as cm
 
     cfg = load_config()
     off = dataclasses.replace(cfg, estimator=dataclasses.replace(cfg.estimator, servo_term=False))

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from sim.kinematic import sample_camera
-from vscbf_service import camera_model as cm
-from vscbf_service import cbf
-from vscbf_service.cbf import ObstacleMeasurement
 from vscbf_service.config import VscbfConfig
-from vscbf_service.kinematics import UR3Kinematics
-from vscbf_service.safety_filter import ObstacleRow, SafetyFilter
+from vscbf_service.control import camera_model as cm
+from vscbf_service.control import cbf
+from vscbf_service.control.cbf import ObstacleMeasurement
+from vscbf_service.control.kinematics import UR3Kinematics
+from vscbf_service.control.safety_filter import ObstacleRow, SafetyFilter
 
 Q0 = np.array([0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
 
@@ -305,7 +305,7 @@ def _reference_optimum(cp, sf, cfg, P, u_nom, rows):
 def _random_instance(rng, cfg, kin, box, sf):
     """A pose, a nominal command and 1–4 obstacles near the end effector's pixel, h >= 0
     small (the filter matters most as h → 0), some with their own (sighting-like) box."""
-    from vscbf_service.intervals import IntervalArray
+    from vscbf_service.control.intervals import IntervalArray
 
     P = cm.motion_regressor(kin.state(Q0 + rng.normal(scale=0.3, size=6)))
     u_nom = rng.uniform(-1, 1, 6) * sf.limits
