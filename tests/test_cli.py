@@ -52,6 +52,8 @@ def test_bench_control_prints_one_json_object():
         for key in ("p50_us", "p99_us", "iterations_p50", "max_distance"):
             assert key in entry, (name, key)
         assert entry["p50_us"] > 0 and entry["failures"] == 0
+        # every backend's iterations, daqp's and clarabel's too (qpsolvers drops those two)
+        assert isinstance(entry["iterations_p50"], float) and entry["iterations_p50"] >= 1.0, name
     # at equal accuracy: the active-set answers agree with the reference to ~1e-8 rad/s
     assert data["solvers"]["vscbf"]["max_distance"] < 1e-6
     assert data["solvers"]["daqp"]["max_distance"] < 1e-6

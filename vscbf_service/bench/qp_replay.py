@@ -16,10 +16,12 @@ of any entry (it is in ``solve_p50_us`` of the closed loop).
 
 from __future__ import annotations
 
+import contextlib
 import math
+import sys
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -151,13 +153,61 @@ def replay_filter(sf: SafetyFilter, qps: Sequence[QPData], refs: Sequence[np.nda
     return ReplayEntry(times, its, dist, fails)
 
 
-def _iterations(name: str, extras: dict[str, Any]) -> float:
+def _iterations(name: str, extras: dict[str, Any], counted: list[float]) -> float:
     info = extras.get("info")
-    if name == "proxqp" and info is not None:
+    if name in ("proxqp", "piqp") and info is not None:
         return float(info.iter)
-    if name == "piqp" and info is not None:
-        return float(info.iter)
-    return math.nan  # daqp and clarabel report none through qpsolvers
+    return counted.pop() if counted else math.nan
+
+
+class _Counting:
+    """A stand-in for the ``daqp`` or ``clarabel`` module inside qpsolvers' backend module.
+
+    qpsolvers drops the iteration count of these two backends; this records it from the
+    backend's own result on each call (one Python call more inside the timed solve: well
+    under a microsecond) and delegates everything else to the real module.
+    """
+
+    def __init__(self, module: Any, counted: list[float]):
+        self._module = module
+        self._counted = counted
+
+    def __getattr__(self, attr: str) -> Any:
+        return getattr(self._module, attr)
+
+    def solve(self, *args: Any, **kwargs: Any) -> Any:  # daqp.solve
+        out = self._module.solve(*args, **kwargs)
+        self._counted.append(float(out[3]["iterations"]))
+        return out
+
+    def DefaultSolver(self, *args: Any, **kwargs: Any) -> Any:  # clarabel.DefaultSolver
+        solver = self._module.DefaultSolver(*args, **kwargs)
+        counted = self._counted
+
+        class _Solver:
+            def solve(self) -> Any:
+                result = solver.solve()
+                counted.append(float(result.iterations))
+                return result
+
+        return _Solver()
+
+
+@contextlib.contextmanager
+def _iteration_counter(name: str) -> Iterator[list[float]]:
+    """While active, qpsolvers' daqp or clarabel backend records its iterations (a list)."""
+    counted: list[float] = []
+    module_name = {"daqp": "qpsolvers.solvers.daqp_", "clarabel": "qpsolvers.solvers.clarabel_"}.get(name)
+    backend = sys.modules.get(module_name) if module_name else None
+    if backend is None or not hasattr(backend, name):
+        yield counted
+        return
+    real = getattr(backend, name)
+    setattr(backend, name, _Counting(real, counted))
+    try:
+        yield counted
+    finally:
+        setattr(backend, name, real)
 
 
 def replay_qpsolvers(name: str, qps: Sequence[QPData], refs: Sequence[np.ndarray], n_u: int) -> ReplayEntry:
@@ -182,15 +232,17 @@ def replay_qpsolvers(name: str, qps: Sequence[QPData], refs: Sequence[np.ndarray
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "warm start ignored by this backend" and the like
         solve_problem(problems[0], solver=name, **settings)  # load the backend once, untimed
-        for prob, ref in zip(problems, refs, strict=True):
-            t0 = time.perf_counter()
-            sol = solve_problem(prob, solver=name, initvals=x_prev, **settings)
-            times.append(time.perf_counter() - t0)
-            found = bool(sol.found) and sol.x is not None
-            fails += not found
-            x_prev = np.asarray(sol.x) if found else None
-            its.append(_iterations(name, sol.extras or {}))
-            dist.append(_distance(x_prev, ref, n_u))
+        with _iteration_counter(name) as counted:
+            for prob, ref in zip(problems, refs, strict=True):
+                counted.clear()
+                t0 = time.perf_counter()
+                sol = solve_problem(prob, solver=name, initvals=x_prev, **settings)
+                times.append(time.perf_counter() - t0)
+                found = bool(sol.found) and sol.x is not None
+                fails += not found
+                x_prev = np.asarray(sol.x) if found else None
+                its.append(_iterations(name, sol.extras or {}, counted))
+                dist.append(_distance(x_prev, ref, n_u))
     return ReplayEntry(times, its, dist, fails)
 
 

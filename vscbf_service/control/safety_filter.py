@@ -1,4 +1,4 @@
-"""The safety filter (44): a QP on OSQP with one VS-CBF row per visible obstacle.
+"""The safety filter (44): a QP (DAQP by default, OSQP selectable) with one VS-CBF row per visible obstacle.
 
     min ‖u − û‖²  s.t.  |u_j| <= q̇_max,j  and, per obstacle i, the CBF row of the mode
 
