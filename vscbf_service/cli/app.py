@@ -25,7 +25,9 @@ def _cmd_demo_kinematic(args: argparse.Namespace) -> int:
     if args.sweep:
         from sim.kinematic import proof_cameras, proof_sweep
 
-        result = proof_sweep(cfg, proof_cameras(args.sweep_seeds, args.sweep_corners))
+        sweep_modes = ("exact", "paper", "off") if args.mode == "all" else (args.mode,)
+        result = proof_sweep(cfg, proof_cameras(args.sweep_seeds, args.sweep_corners),
+                             compare_servo_term=args.compare_servo_term, modes=sweep_modes)
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "sweep.json").write_text(_dump(result))
@@ -67,7 +69,8 @@ def _cmd_bench_control(args: argparse.Namespace) -> int:
     from vscbf_service.bench.control import bench_control
     from vscbf_service.config import load_config
 
-    print(_dump(bench_control(load_config(args.config), cycles=args.cycles, seed=args.seed)))
+    print(_dump(bench_control(load_config(args.config), cycles=args.cycles, seed=args.seed,
+                              replay_cycles=args.replay_cycles)))
     return 0
 
 
@@ -94,6 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="run the proof over many cameras of the box and print the aggregate")
     kin.add_argument("--sweep-seeds", type=int, default=24, help="random cameras in the sweep")
     kin.add_argument("--sweep-corners", type=int, default=32, help="box corners in the sweep")
+    kin.add_argument("--compare-servo-term", action="store_true",
+                     help="sweep: also run exact with the estimator's servo term off")
     kin.set_defaults(func=_cmd_demo_kinematic)
 
     bench = sub.add_parser("bench", help="benchmarks (print one JSON object)")
@@ -102,6 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--config", help="configuration file (default config/core.toml)")
     ctl.add_argument("--cycles", type=int, default=10_000)
     ctl.add_argument("--seed", type=int, default=0)
+    ctl.add_argument("--replay-cycles", type=int, default=None,
+                     help="replay only the first N recorded QPs to the other solvers (default all)")
     ctl.set_defaults(func=_cmd_bench_control)
     svc = bench_sub.add_parser(
         "service", help="the service loop: frame-to-speedj latency and the highest camera rate without drops"

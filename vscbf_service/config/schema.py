@@ -208,6 +208,9 @@ class EstimatorConfig:
     scaling: Literal["box", "none"] = "box"
     #: a pose must bring at least this much new information (leverage) to enter the memory
     min_leverage: float = 0.05
+    #: the servo term (1/ᶜz) Γ⁻¹ YᵀBΔy of (27b) in the target's estimator; false leaves the
+    #: memory term alone (a projected least-squares fit), for comparisons
+    servo_term: bool = True
 
     def _validate(self, ctx: LoadContext, key: str) -> None:
         if self.memory_size < 20:
@@ -240,9 +243,14 @@ class FilterConfig:
     slack_weight: float = 1e4
     #: obstacle rows kept in the QP (more visible obstacles are refused)
     max_obstacles: int = 4
+    #: the QP backend: "daqp" (dual active set: the QP's optimum to rounding) or "osqp"
+    #: (ADMM to eps_abs/eps_rel, then polished)
+    solver: Literal["daqp", "osqp"] = "daqp"
+    #: OSQP's tolerances
     eps_abs: float = 1e-4
     eps_rel: float = 1e-4
-    #: OSQP iteration cap; an iterate that reaches it is checked and scaled like any other
+    #: iteration cap (OSQP: an iterate that reaches it is checked and scaled like any other;
+    #: DAQP: reaching it fails closed)
     max_iter: int = 500
     #: mode = "off" (no safety filter: u = u_nom) is refused unless this says so; the
     #: service then logs a warning event every minute while it runs
