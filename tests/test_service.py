@@ -8,6 +8,7 @@ recovers or exits as its module docstring documents.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -15,6 +16,7 @@ import os
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 from typing import Any
@@ -39,6 +41,7 @@ class RecordingTelemetry:
         self.events: list[tuple[str, str, dict[str, Any]]] = []
         self.states = 0
         self.commands: list[Any] = []
+        self.audit: list[dict[str, Any]] = []
 
     def publish_event(self, kind: str, message: str = "", **kw: Any) -> bool:
         self.events.append((kind, message, kw))
@@ -59,6 +62,10 @@ class RecordingTelemetry:
 
     def set_config(self, cfg: Any) -> None:
         pass
+
+    def take_audit(self) -> list[dict[str, Any]]:
+        out, self.audit = self.audit, []
+        return out
 
     def poll_command(self) -> Any:
         return self.commands.pop(0) if self.commands else None
@@ -275,6 +282,28 @@ def test_pause_and_resume_commands_hold_the_arm_and_stop_always_wins(harness):
     assert h.service.task.phase == "stopped" and h.service.task.failure == "stopped by command"
 
 
+def test_every_command_and_its_sender_is_in_the_run_record_and_the_journal(harness, caplog):
+    from vscbf_service.telemetry import Command
+
+    h = harness.start()
+    h.wait_for(lambda: moving(h), 10, "moving")
+    with caplog.at_level(logging.INFO, logger="vscbf.service"):
+        h.telemetry.audit += [{"command": "pause", "sender": "operator-alice", "accepted": True},
+                              {"count": 37, "accepted": False}]
+        h.telemetry.commands.append(Command.PAUSE)
+        h.wait_for(lambda: h.service.paused, 2, "paused")
+        h.telemetry.commands.append(Command.STOP)
+        h.join()
+    events = h.events()
+    cmd = next(e for e in events if e["kind"] == "command")
+    assert cmd["data"]["sender"] == "operator-alice" and cmd["data"]["command"] == "pause"
+    refused = next(e for e in events if e["kind"] == "commands_refused")
+    assert refused["data"]["count"] == 37 and refused["level"] == "warning"
+    assert any("received pause from operator-alice" in r.getMessage() for r in caplog.records)
+    # Not published again: the publisher has put it on telemetry already.
+    assert not [k for k, _, _ in h.telemetry.events if k in ("command", "commands_refused")]
+
+
 def _in_the_loop(tmp_path: Path, probe: Any, **service: Any) -> tuple[Any, list[str]]:
     """``probe()`` called on the loop's thread in its first cycle; with the realtime events."""
     h = Harness(tmp_path, **service)
@@ -339,7 +368,10 @@ def _service_config(tmp: Path, mock: Any, **extra: str) -> Path:
         f'[telemetry]\nrobot = "t{os.getpid()}"\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n'
     )
     for section, body in extra.items():
-        text += f"[{section}]\n{body}\n"
+        if f"[{section}]\n" in text:  # a table given once: its keys go under the existing header
+            text = text.replace(f"[{section}]\n", f"[{section}]\n{body}\n", 1)
+        else:
+            text += f"[{section}]\n{body}\n"
     path = tmp / "service.toml"
     path.write_text(text)
     return path
@@ -447,3 +479,254 @@ def test_a_killed_service_loses_at_most_the_last_second_of_its_run_record(tmp_pa
     assert rec.t_s.size > 30
     killed_t_s = started_t_s + (killed_wall - started_wall)  # the kill, in service time
     assert rec.t_s[-1] >= killed_t_s - 1.0, (rec.t_s[-1], killed_t_s)
+
+
+# ----------------------------------------------------------------------------- no motion without an operator
+
+
+def _write_run(root: Path, name: str, *events: dict[str, Any]) -> Path:
+    run = root / name
+    run.mkdir(parents=True)
+    (run / "events.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
+    return run
+
+
+def test_a_service_after_an_abnormal_exit_comes_up_held_and_once_never_does(tmp_path):
+    from vscbf_service.config import config_dir, load_config
+    from vscbf_service.runtime.run_cli import hold_reason
+
+    cfg = load_config(config_dir() / "sim.toml")
+    current = tmp_path / "c-now"
+    assert hold_reason(cfg, current, once=False) is None  # the first run
+    _write_run(tmp_path, "a-killed", {"kind": "started"}, {"kind": "phase"})  # SIGKILL: no exit event
+    why = hold_reason(cfg, current, once=False)
+    assert why is not None and "a-killed" in why and "without an exit event" in why
+    assert hold_reason(cfg, current, once=True) is None  # --once: the operator at the prompt
+    import os as _os
+    import time as _time
+    _write_run(tmp_path, "b-lost", {"kind": "exit", "data": {"exit_status": 3, "clean": False}})
+    _os.utime(tmp_path / "b-lost" / "events.jsonl", (_time.time() + 5, _time.time() + 5))
+    why = hold_reason(cfg, current, once=False)
+    assert why is not None and "status 3" in why
+    _write_run(tmp_path, "d-clean", {"kind": "exit", "data": {"exit_status": 0, "clean": True}})
+    _os.utime(tmp_path / "d-clean" / "events.jsonl", (_time.time() + 10, _time.time() + 10))
+    assert hold_reason(cfg, current, once=False) is None  # a clean stop: the next run may go
+    import dataclasses
+    held_cfg = dataclasses.replace(cfg, service=dataclasses.replace(cfg.service, start_held=True))
+    assert "start_held" in (hold_reason(held_cfg, current, once=False) or "")
+
+
+def test_a_service_restarted_after_sigkill_holds_the_arm_until_vscbf_start(tmp_path, mock_robot):
+    path = _service_config(tmp_path, mock_robot)
+    first = _start_service(path, tmp_path / "run1")
+    try:
+        _wait_for_event(tmp_path / "run1", "phase", first, 60)
+        first.kill()  # SIGKILL, as systemd's watchdog or an OOM kill would
+        first.communicate(timeout=30)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    run2 = tmp_path / "run2"
+    second = _start_service(path, run2)
+    try:
+        _wait_for_event(run2, "held", second, 60)
+        t_held = time.monotonic()
+        time.sleep(0.5)
+        while time.monotonic() - t_held < 3.0 and load_run_record(run2).t_s.size < 20:
+            time.sleep(0.1)
+        rec = load_run_record(run2)
+        assert rec.t_s.size >= 10  # the loop runs: perception, telemetry, the record
+        assert np.all(rec.u == 0.0)  # but nothing moves
+        events = [json.loads(line) for line in (run2 / "events.jsonl").read_text().splitlines()]
+        held = next(e for e in events if e["kind"] == "held")
+        assert "run1" in held["message"] and "without an exit event" in held["message"]
+        assert not [e for e in events if e["kind"] == "phase"]  # the task did not begin
+        out = subprocess.run([sys.executable, "-m", "vscbf_service.cli", "start", "--config", str(path)],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
+        _wait_for_event(run2, "phase", second, 30)  # excite begins once the operator started it
+        events = [json.loads(line) for line in (run2 / "events.jsonl").read_text().splitlines()]
+        assert any(e["kind"] == "start" and "vscbf start" in e["message"] for e in events)
+        second.send_signal(signal.SIGTERM)
+        second.communicate(timeout=30)
+        assert second.returncode == 0
+        last = json.loads((run2 / "events.jsonl").read_text().splitlines()[-1])
+        assert last["kind"] == "exit" and last["data"]["clean"] is True
+    finally:
+        if second.poll() is None:
+            second.kill()
+
+
+# ----------------------------------------------------------------------- checked before anything connects
+
+
+def _bad_scene(tmp: Path) -> str:
+    from sim.scene import scenes_dir
+
+    text = (scenes_dir() / "paper.toml").read_text()
+    text = text.replace("size_m = [0.025, 0.07]", "size_m = [-1.0, 0.07]", 1)  # obstacle_a's radius
+    path = tmp / "bad-scene.toml"
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.mark.parametrize("case", ["missing_scene", "bad_scene", "missing_recording", "missing_certificate",
+                                  "unwritable_runs"])
+def test_a_bad_file_or_runs_directory_exits_2_before_anything_connects(tmp_path, mock_robot, case):
+    run_dir = tmp_path / "runs" / "run"
+    extra: dict[str, str] = {}
+    if case == "missing_scene":
+        extra, key, words = {"service": 'scene = "missing-scene.toml"'}, "service.scene", "missing-scene.toml"
+    elif case == "bad_scene":
+        extra = {"service": f'scene = "{_bad_scene(tmp_path)}"'}
+        key, words = "service.scene", "bad-scene.toml"
+    elif case == "missing_recording":
+        extra = {"service": 'camera = "replay"\nrecording = "no-such.bag"'}
+        key, words = "service.recording", "no-such.bag"
+    elif case == "missing_certificate":
+        extra = {"telemetry": f'tls_root_ca = "{tmp_path}/ca.pem"\n'
+                              f'tls_certificate = "{tmp_path}/s.pem"\ntls_private_key = "{tmp_path}/s.key"'}
+        key, words = "telemetry.tls_root_ca", "ca.pem"
+    else:
+        (tmp_path / "runs").write_text("a file, not a directory")
+        key, words = "service.run_dir", "not writable"
+    path = _service_config(tmp_path, mock_robot, **extra)
+    if case == "missing_certificate":
+        path.write_text(path.read_text().replace('listen = ["tcp/', 'listen = ["tls/'))
+    proc = _start_service(path, run_dir)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2, err[-2000:]
+    assert key in err and words in err and str(path) in err, err[-2000:]
+    # Nothing connected: no RTDE client, no stop ever sent, no run directory.
+    assert mock_robot.rtde.streaming_clients == 0 and not mock_robot.stop_log.times
+    assert not run_dir.exists()
+
+
+def test_the_mock_robot_child_dies_with_a_sigkilled_parent(tmp_path):
+    ports = [free_port() for _ in range(3)]
+    code = textwrap.dedent(f"""
+        import dataclasses, sys, time
+        from vscbf_service.config import config_dir, load_config
+        from vscbf_service.runtime.run_cli import launch_mock_robot
+        cfg = load_config(config_dir() / "sim.toml")
+        cfg = dataclasses.replace(cfg, rtde=dataclasses.replace(
+            cfg.rtde, rtde_port={ports[0]}, secondary_port={ports[1]}, dashboard_port={ports[2]}))
+        proc = launch_mock_robot(cfg, "kinematic", "paper", 60.0, quiet=True)
+        print(proc.pid, flush=True)
+        time.sleep(120)
+    """)
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    child_pid = None
+    try:
+        assert parent.stdout is not None
+        child_pid = int(parent.stdout.readline())
+        os.kill(child_pid, 0)  # alive
+        parent.kill()  # SIGKILL: no atexit, no finally
+        parent.wait(30)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            try:
+                os.kill(child_pid, 0)
+            except ProcessLookupError:
+                break
+            # reaped by init (or still a zombie of ours: a zombie has state Z)
+            stat = Path(f"/proc/{child_pid}/stat")
+            if stat.exists() and stat.read_text().split(")")[-1].split()[0] == "Z":
+                break
+            time.sleep(0.1)
+        else:
+            raise AssertionError(f"the mock robot {child_pid} outlived its SIGKILLed parent")
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        if child_pid is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(child_pid, signal.SIGKILL)
+
+
+def test_an_unfiltered_run_must_be_meant_and_says_so_every_period(tmp_path, monkeypatch):
+    import dataclasses
+
+    from vscbf_service.config import config_dir, load_config
+    from vscbf_service.errors import ConfigError
+    from vscbf_service.runtime import service as service_module
+
+    path = tmp_path / "off.toml"
+    path.write_text(f'extends = "{config_dir() / "sim.toml"}"\n[filter]\nmode = "off"\n')
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert info.value.key == "filter.allow_unfiltered"
+    path.write_text(path.read_text() + "allow_unfiltered = true\n")
+    assert load_config(path).filter.mode == "off"
+
+    monkeypatch.setattr(service_module, "UNFILTERED_WARNING_PERIOD_S", 0.5)
+    h = Harness(tmp_path)
+    h.service.cfg = dataclasses.replace(h.service.cfg, filter=dataclasses.replace(
+        h.service.cfg.filter, mode="off", allow_unfiltered=True))
+    h.start()
+    try:
+        def warnings() -> int:
+            if not (h.run_dir / "events.jsonl").exists():
+                return 0
+            return sum(e["kind"] == "unfiltered" for e in h.events())
+
+        h.wait_for(lambda: warnings() >= 3, 10, "three warnings")
+        warned = [e for e in h.events() if e["kind"] == "unfiltered"]
+        assert all(e["level"] == "warning" for e in warned)
+        gaps = np.diff([e["t_s"] for e in warned])
+        assert np.all(gaps >= 0.5 - 0.05) and np.all(gaps < 2.0), gaps
+    finally:
+        h.service.request_stop("test over")
+        h.join()
+        h.close()
+
+
+def test_a_run_record_that_cannot_be_written_stops_the_arm_and_exits_5(harness, caplog):
+    from vscbf_service.runtime.service import EXIT_RECORD_FAILED
+
+    h = harness.start()
+    h.wait_for(lambda: moving(h), 10, "moving")
+    # Every later line goes to /dev/full: the writer's next flush fails with ENOSPC, for real.
+    writer = h.service.writer
+
+    def full(name: str) -> Any:
+        if name not in writer._files:
+            writer._files[name] = open("/dev/full", "a", encoding="utf-8")  # noqa: SIM115 - the writer closes it
+        return writer._files[name]
+
+    writer._file = full  # type: ignore[method-assign]
+    writer._files = {name: open("/dev/full", "a", encoding="utf-8")  # noqa: SIM115
+                     for name in list(writer._files)}
+    t_fault = time.monotonic()
+    with caplog.at_level(logging.ERROR, logger="vscbf.service"):
+        status = h.join()
+    assert status == EXIT_RECORD_FAILED == 5
+    assert isinstance(writer.error, OSError)
+    stop = h.stops.first_after(t_fault)
+    assert stop is not None  # the arm was stopped
+    assert not h.service._moving
+    assert any("run record cannot be written" in r.getMessage() for r in caplog.records)
+    assert ("record_failed" in [k for k, _, _ in h.telemetry.events])
+
+
+def test_a_held_service_moves_only_after_an_operators_start_command(harness):
+    from vscbf_service.telemetry import Command
+
+    h = harness
+    h.service.held = "the previous run r0 ended without an exit event (killed or crashed)"
+    h.start()
+    h.wait_for(lambda: (h.run_dir / "events.jsonl").exists()
+               and any(e["kind"] == "held" for e in h.events()), 10, "the held event")
+    time.sleep(1.5)
+    assert not h.service._moving and not moving(h)  # nothing moved
+    assert not [e for e in h.events() if e["kind"] == "phase"]
+    h.telemetry.commands.append(Command.RESUME)  # not a start: still held
+    time.sleep(0.5)
+    assert h.service.held is not None and not h.service._moving
+    h.telemetry.commands.append(Command.START)
+    h.wait_for(lambda: moving(h), 10, "moving after start")
+    h.wait_for(lambda: any(e["kind"] == "start" for e in h.events()), 5, "the start event")
+    started = next(e for e in h.events() if e["kind"] == "start")
+    assert "killed or crashed" in started["message"]
+    h.telemetry.commands.append(Command.STOP)
+    h.join()

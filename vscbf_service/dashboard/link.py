@@ -84,6 +84,8 @@ class ZenohLink:
         self._peers: tuple[str, ...] = ()
         self._routers: tuple[str, ...] = ()
         self._error = ""
+        #: this dashboard's identity (certificate common name or user name), sent with commands
+        self._identity = config.identity() or "unnamed"
         self._dropped = 0
         self._attempts = 0
         self._closed = False
@@ -140,7 +142,8 @@ class ZenohLink:
                 state = "connecting"
             else:
                 state = "connected" if (self._peers or self._routers) else "disconnected"
-            return LinkStatus(state, self.config.mode, self.config.endpoints, self._zid, self._peers,
+            return LinkStatus(state, self.config.mode or "of the file", self.config.endpoints, self._zid,
+                              self._peers,
                               self._routers, self._error, self._dropped, self._attempts,
                               tuple(self._names))
 
@@ -165,7 +168,7 @@ class ZenohLink:
             session = self._session
         if session is None:
             raise DashboardError(f"{command.value} not sent to {robot}: the Zenoh session is not open")
-        payload = json.dumps({"schema": SCHEMA_CMD, "command": command.value})
+        payload = json.dumps({"schema": SCHEMA_CMD, "command": command.value, "sender": self._identity})
         try:
             session.put(f"vscbf/{robot}/cmd", payload, encoding=zenoh.Encoding.APPLICATION_JSON,
                         congestion_control=zenoh.CongestionControl.BLOCK,
