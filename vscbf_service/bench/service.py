@@ -152,8 +152,11 @@ def _run_at(cfg: VscbfConfig, bank: list[tuple[Frame, tuple[float, ...]]], rate_
         import threading
 
         dropped_at_stop: list[int] = []
+        received_at_stop: list[int] = []
 
         def stop() -> None:
+            # counted when the run ends: frames that come while the loop winds down are neither
+            received_at_stop.append(service.slot.received)
             dropped_at_stop.append(service.slot.dropped)
             service.request_stop("benchmark over")
 
@@ -169,7 +172,7 @@ def _run_at(cfg: VscbfConfig, bank: list[tuple[Frame, tuple[float, ...]]], rate_
     comp = np.array(st.compute_s[5:]) * 1e3
     return {
         "rate_hz": rate_hz,
-        "frames": service.slot.received,
+        "frames": received_at_stop[0] if received_at_stop else service.slot.received,
         "cycles": st.cycles,
         "dropped": dropped_at_stop[0] if dropped_at_stop else service.slot.dropped,
         "latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else math.nan,
