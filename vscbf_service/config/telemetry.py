@@ -18,14 +18,16 @@ from typing import Any, Literal
 from vscbf_service.errors import ConfigError
 from vscbf_service.jsonable import jsonable
 
-__all__ = ["TelemetryConfig", "endpoint_host", "is_loopback_endpoint"]
+__all__ = ["TelemetryConfig", "endpoint_host", "is_loopback_endpoint", "valid_identity"]
 
 _MODES = ("peer", "client", "router")
 _OVERFLOW = ("drop_oldest", "drop_newest")
 _CHUNK = re.compile(r"^[A-Za-z0-9_.-]+$")
 _ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")
-#: an identity: a certificate common name or a user name (no wildcards, no spaces)
-_IDENTITY = re.compile(r"^[A-Za-z0-9_.@-]{1,64}$")
+#: an identity: a certificate common name or a user name, and one key-expression chunk
+#: (its command key is vscbf/<robot>/cmd/<identity>): no wildcards, no spaces, no "/",
+#: not starting with "@" (a verbatim chunk, which the service's cmd/* would not match)
+_IDENTITY = re.compile(r"^[A-Za-z0-9_.-][A-Za-z0-9_.@-]{0,63}$")
 #: link protocols that authenticate and encrypt (with certificates)
 _TLS_PROTOCOLS = ("tls", "quic")
 _TLS_KEYS = ("tls_root_ca", "tls_certificate", "tls_private_key")
@@ -54,6 +56,12 @@ def is_loopback_endpoint(endpoint: str) -> bool:
 
 
 
+def valid_identity(identity: str) -> bool:
+    """Whether ``identity`` can be an operator's: 1 to 64 of letters, digits, ``_ . @ -``,
+    not starting with ``@`` (one key-expression chunk: ``vscbf/<robot>/cmd/<identity>``)."""
+    return bool(_IDENTITY.match(identity)) and identity not in (".", "..")
+
+
 def _problem(v: Mapping[str, Any]) -> tuple[str, str] | None:
     """The first invalid field of a telemetry section and why, or None (values well typed)."""
     if not _CHUNK.match(v["robot"]):
@@ -75,9 +83,10 @@ def _problem(v: Mapping[str, Any]) -> tuple[str, str] | None:
     if v["overflow"] not in _OVERFLOW:
         return "overflow", f"must be one of {', '.join(_OVERFLOW)}, got {v['overflow']!r}"
     for identity in v["operator_identities"]:
-        if not _IDENTITY.match(identity):
-            return ("operator_identities", "an identity is a certificate common name or a user name "
-                    f"(1 to 64 of letters, digits, _ . @ -), got {identity!r}")
+        if not valid_identity(identity):
+            return ("operator_identities", "an identity is a certificate common name or a user name, "
+                    "and one key-expression chunk (its commands go on vscbf/<robot>/cmd/<identity>): "
+                    f"1 to 64 of letters, digits, _ . @ -, not starting with @, got {identity!r}")
     tls_given = [k for k in _TLS_KEYS if v[k]]
     if tls_given and len(tls_given) != len(_TLS_KEYS):
         missing = next(k for k in _TLS_KEYS if not v[k])
@@ -128,10 +137,12 @@ class TelemetryConfig:
     queue_size: int = 64
     #: which message a full queue gives up: the oldest (keeps the stream fresh) or the newest
     overflow: Literal["drop_oldest", "drop_newest"] = "drop_oldest"
-    #: subscribe to vscbf/<robot>/cmd (pause, resume, stop, start)
+    #: subscribe to vscbf/<robot>/cmd/<identity> (pause, resume, stop, start), and record
+    #: puts on the plain vscbf/<robot>/cmd as refused (unauthenticated)
     commands_enabled: bool = False
-    #: the operators: certificate common names (mutual TLS) or user names (user/password)
-    #: whose peers may put commands, enforced by Zenoh access control; never served to peers
+    #: the operators: certificate common names (mutual TLS) or user names (user/password);
+    #: each may put on vscbf/<robot>/cmd/<its identity> only, enforced by Zenoh access
+    #: control; never served to peers
     operator_identities: tuple[str, ...] = ()
     #: the CA certificate (PEM) that signed every peer's certificate: mutual TLS on; a
     #: relative path is relative to the configuration file

@@ -27,6 +27,7 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, NamedTuple
 
+from vscbf_service.config.telemetry import valid_identity
 from vscbf_service.dashboard.config import DashboardConfig
 from vscbf_service.dashboard.errors import DashboardError
 from vscbf_service.dashboard.fleet import Fleet
@@ -84,8 +85,9 @@ class ZenohLink:
         self._peers: tuple[str, ...] = ()
         self._routers: tuple[str, ...] = ()
         self._error = ""
-        #: this dashboard's identity (certificate common name or user name), sent with commands
-        self._identity = config.identity() or "unnamed"
+        #: this dashboard's identity (certificate common name or user name): its commands go
+        #: on vscbf/<robot>/cmd/<identity>, which the service admits only from that identity
+        self._identity = config.identity()
         self._dropped = 0
         self._attempts = 0
         self._closed = False
@@ -157,20 +159,28 @@ class ZenohLink:
         self._offer(("discover", robot))
 
     def send_command(self, robot: str, command: Command) -> None:
-        """Put ``command`` on ``vscbf/<robot>/cmd`` as ``vscbf.cmd/1``; :class:`DashboardError` if not sent.
+        """Put ``command`` on ``vscbf/<robot>/cmd/<identity>`` as ``vscbf.cmd/1``.
 
+        :class:`DashboardError` if not sent (no session, or no identity to send as).
         Whether the service may act on it is checked before (``Fleet.check_command``) and
-        enforced by the service's access control.
+        enforced by the service's access control, which admits a put on that key only
+        from the peer whose certificate (or user name) is that identity.
         """
         import zenoh
 
+        if not valid_identity(self._identity):
+            raise DashboardError(
+                f"{command.value} not sent to {robot}: this dashboard has no identity to send as "
+                f"({'got ' + repr(self._identity) if self._identity else 'none'}); commands go on "
+                f"vscbf/{robot}/cmd/<identity>, from a --zenoh-config with an operator's certificate "
+                "(transport/link/tls/connect_certificate) or user name (transport/auth/usrpwd/user)")
         with self._lock:
             session = self._session
         if session is None:
             raise DashboardError(f"{command.value} not sent to {robot}: the Zenoh session is not open")
-        payload = json.dumps({"schema": SCHEMA_CMD, "command": command.value, "sender": self._identity})
+        payload = json.dumps({"schema": SCHEMA_CMD, "command": command.value})
         try:
-            session.put(f"vscbf/{robot}/cmd", payload, encoding=zenoh.Encoding.APPLICATION_JSON,
+            session.put(f"vscbf/{robot}/cmd/{self._identity}", payload, encoding=zenoh.Encoding.APPLICATION_JSON,
                         congestion_control=zenoh.CongestionControl.BLOCK,
                         priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
         except Exception as error:  # zenoh's own error type

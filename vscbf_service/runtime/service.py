@@ -77,6 +77,7 @@ from vscbf_service.runtime.sdnotify import SystemdNotifier
 from vscbf_service.task.sequencer import FINAL_PHASES, TaskSequencer, TaskStep
 from vscbf_service.telemetry import Command, CycleContext, TelemetryPublisher
 from vscbf_service.telemetry.thumbnail import ImageWorker
+from vscbf_service.telemetry.commands import refusal_message
 
 log = logging.getLogger("vscbf.service")
 
@@ -429,7 +430,7 @@ class Service:
                     self.event("command", f"received {entry['command']} from {entry['sender']}",
                                publish=False, **entry)
                 else:
-                    self.event("commands_refused", f"{entry['count']} command(s) refused",
+                    self.event("commands_refused", refusal_message(entry["count"], entry.get("reasons", {})),
                                level="warning", publish=False, **entry)
             # one command a pass: a stop stays pending in the inbox ("stop always wins")
             cmd = self.telemetry.poll_command()

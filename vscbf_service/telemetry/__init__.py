@@ -10,8 +10,11 @@ Key expressions, with ``<robot>`` = :attr:`TelemetryConfig.robot`:
 ``vscbf/<robot>/alive``     liveliness token, present while the session is open
 ``vscbf/<robot>/status``    queryable, JSON ``vscbf.status/1`` (latest snapshot)
 ``vscbf/<robot>/config``    queryable, JSON ``vscbf.config/1``
-``vscbf/<robot>/cmd``       subscriber, only with ``commands_enabled``: ``pause``,
+``vscbf/<robot>/cmd/<id>``  subscriber, only with ``commands_enabled``: ``pause``,
                             ``resume``, ``stop``, ``start`` (text or JSON ``vscbf.cmd/1``)
+                            from the operator whose identity is ``<id>``
+``vscbf/<robot>/cmd``       subscriber, only with ``commands_enabled``: never acted on,
+                            recorded as refused (unauthenticated)
 ==========================  ==========================================================
 
 One module per concept: :mod:`~vscbf_service.telemetry.messages` (schemas, fields and
@@ -25,8 +28,9 @@ overlays and JPEG), :mod:`~vscbf_service.telemetry.certs` (the CA and certificat
 The service's Zenoh config always carries an access control list
 (:func:`~vscbf_service.telemetry.access.access_control`): only the service puts within
 ``vscbf/<robot>/**``; every peer may subscribe and query; ``put`` on
-``vscbf/<robot>/cmd`` only from ``operator_identities`` (certificate common names or
-user names, never Zenoh IDs), and only when commands are on.
+``vscbf/<robot>/cmd/<identity>`` only from that identity, one of ``operator_identities``
+(certificate common names or user names, never Zenoh IDs), and only when commands are
+on: the sender the service records is the one the transport authenticated.
 """
 
 from vscbf_service.config.telemetry import TelemetryConfig

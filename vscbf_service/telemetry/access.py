@@ -11,8 +11,13 @@ The access control is always on (default deny), whatever ``commands_enabled`` sa
 - no peer may put, delete, reply, declare a queryable or a liveliness token there:
   only the service (this session) publishes ``vscbf/<robot>/**``; forged state, events
   or ghost robots are dropped at the service and reach no dashboard;
-- ``put`` on ``vscbf/<robot>/cmd`` only from the identities in
-  ``telemetry.operator_identities`` (and only when ``commands_enabled``).
+- with ``commands_enabled``, each identity in ``telemetry.operator_identities`` may put
+  on ``vscbf/<robot>/cmd/<identity>``, its own key and no other: the service takes the
+  sender from the key, so the sender it records is the one the transport
+  authenticated (a payload's claim counts for nothing). Anyone may put on the plain
+  ``vscbf/<robot>/cmd`` (an earlier interface): the service never acts on it and
+  records it as a refused, unauthenticated command. Puts on command keys are never
+  passed on to other peers. With commands off, no put on a command key is admitted.
 
 Gossip scouting is off: the service does not tell peers about each other, so a
 dashboard connects to the service only (it cannot be led to a forger's listener).
@@ -29,7 +34,7 @@ from vscbf_service.errors import ConfigError
 if TYPE_CHECKING:
     import zenoh
 
-__all__ = ["access_control", "check_zenoh_config", "zenoh_config", "zenoh_config_dict"]
+__all__ = ["access_control", "check_zenoh_config", "command_key", "zenoh_config", "zenoh_config_dict"]
 
 #: message kinds the service may send (egress) within vscbf/<robot>/**
 _EGRESS_MESSAGES = (
@@ -46,6 +51,11 @@ _OWNED = ("mode", "listen/endpoints", "connect/endpoints", "scouting/multicast/e
           "scouting/gossip/enabled", "access_control")
 
 
+def command_key(cfg: TelemetryConfig, identity: str) -> str:
+    """The key expression an operator puts commands on: ``vscbf/<robot>/cmd/<identity>``."""
+    return cfg.key(f"cmd/{identity}")
+
+
 def access_control(cfg: TelemetryConfig) -> dict[str, Any]:
     """The Zenoh 1.x ``access_control`` section (see the module docstring)."""
     scope = [cfg.key("**")]
@@ -56,22 +66,31 @@ def access_control(cfg: TelemetryConfig) -> dict[str, Any]:
         # vscbf/*/alive) is a superset of vscbf/<robot>/**, which a rule on the latter misses
         {"id": "vscbf-monitor-ingress", "permission": "allow", "flows": ["ingress"],
          "messages": list(_MONITOR_INGRESS_MESSAGES), "key_exprs": ["vscbf/**"]},
+        # The service routes for its clients: a command (anyone's, on the plain key) must
+        # not be passed on to the other peers (deny wins over the egress allow).
+        {"id": "vscbf-command-egress", "permission": "deny", "flows": ["egress"],
+         "messages": ["put", "delete"], "key_exprs": [cfg.key("cmd"), cfg.key("cmd/**")]},
     ]
     subjects: list[dict[str, Any]] = [{"id": "vscbf-anyone"}]
     policies: list[dict[str, Any]] = [
-        {"id": "vscbf-monitors", "rules": ["vscbf-egress", "vscbf-monitor-ingress"],
+        {"id": "vscbf-monitors", "rules": ["vscbf-egress", "vscbf-monitor-ingress", "vscbf-command-egress"],
          "subjects": ["vscbf-anyone"]},
     ]
     if cfg.commands_enabled and cfg.operator_identities:
-        rules.append({"id": "vscbf-command-ingress", "permission": "allow", "flows": ["ingress"],
-                      "messages": ["put"], "key_exprs": [cfg.key("cmd")]})
-        # Two subjects: within one subject the lists are ANDed (a common name AND a user name).
-        subjects += [
-            {"id": "vscbf-operators-tls", "cert_common_names": list(cfg.operator_identities)},
-            {"id": "vscbf-operators-usrpwd", "usernames": list(cfg.operator_identities)},
-        ]
-        policies.append({"id": "vscbf-commands", "rules": ["vscbf-command-ingress"],
-                         "subjects": ["vscbf-operators-tls", "vscbf-operators-usrpwd"]})
+        # The plain key: anyone's put reaches the service, which records it as refused.
+        rules.append({"id": "vscbf-unauthenticated-command-ingress", "permission": "allow",
+                      "flows": ["ingress"], "messages": ["put"], "key_exprs": [cfg.key("cmd")]})
+        policies.append({"id": "vscbf-unauthenticated-commands",
+                         "rules": ["vscbf-unauthenticated-command-ingress"], "subjects": ["vscbf-anyone"]})
+        for n, identity in enumerate(cfg.operator_identities):
+            rule = f"vscbf-command-ingress-{n}"
+            rules.append({"id": rule, "permission": "allow", "flows": ["ingress"], "messages": ["put"],
+                          "key_exprs": [command_key(cfg, identity)]})
+            # Two subjects: within one subject the lists are ANDed (a common name AND a user name).
+            subjects += [{"id": f"vscbf-operator-{n}-tls", "cert_common_names": [identity]},
+                         {"id": f"vscbf-operator-{n}-usrpwd", "usernames": [identity]}]
+            policies.append({"id": f"vscbf-commands-{n}", "rules": [rule],
+                             "subjects": [f"vscbf-operator-{n}-tls", f"vscbf-operator-{n}-usrpwd"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 

@@ -1,4 +1,9 @@
-"""Commands on ``vscbf/<robot>/cmd``: parsing, and the inbox the control loop polls."""
+"""Commands on ``vscbf/<robot>/cmd/<identity>``: parsing, refusals, and the inbox the loop polls.
+
+The sender of a command is the last chunk of its key expression, which the access
+control admits only from that identity (:mod:`vscbf_service.telemetry.access`); a
+payload's ``sender`` is never read.
+"""
 
 from __future__ import annotations
 
@@ -8,32 +13,34 @@ import threading
 
 from vscbf_service.telemetry.messages import SCHEMA_CMD
 
-__all__ = ["Command", "CommandInbox", "parse_command"]
+__all__ = ["NOT_A_COMMAND", "NOT_AN_OPERATOR", "Command", "CommandInbox", "parse_command",
+           "refusal_message", "unauthenticated_reason"]
+
+#: why a command from an operator is refused: its payload is none of the commands
+NOT_A_COMMAND = "not pause, resume, stop or start"
+#: why a put on vscbf/<robot>/cmd/<x> is refused when <x> is no operator identity (the
+#: access control admits none: e.g. a wildcard key)
+NOT_AN_OPERATOR = "not on an operator's key"
+
+
+def unauthenticated_reason(robot: str) -> str:
+    """Why a put on the plain ``vscbf/<robot>/cmd`` is refused (its sender is unknown)."""
+    return f"unauthenticated: commands go on vscbf/{robot}/cmd/<identity>"
+
+
+def refusal_message(count: int, reasons: dict[str, int]) -> str:
+    """``"3 command(s) refused: 2 unauthenticated: ...; 1 not pause, ..."``."""
+    return f"{count} command(s) refused: " + "; ".join(f"{n} {why}" for why, n in reasons.items())
+
 
 class Command(enum.StrEnum):
-    """What a peer may ask on ``vscbf/<robot>/cmd``."""
+    """What an operator may ask on ``vscbf/<robot>/cmd/<identity>``."""
 
     PAUSE = "pause"
     RESUME = "resume"
     STOP = "stop"
     #: ends a hold (a service that came up after an abnormal exit); nothing else
     START = "start"
-
-
-def command_sender(payload: bytes) -> str:
-    """The identity a ``vscbf.cmd/1`` payload names as its sender (``sender``), or ``unnamed``.
-
-    Only operator-role peers get a command through the access control, so this is one
-    of ``telemetry.operator_identities``' peers; which one, the peer itself says.
-    """
-    try:
-        obj = json.loads(payload[:1024].decode("utf-8"))
-    except (UnicodeDecodeError, ValueError):
-        return "unnamed"
-    sender = obj.get("sender") if isinstance(obj, dict) else None
-    if isinstance(sender, str) and 0 < len(sender) <= 64 and sender.isprintable():
-        return sender
-    return "unnamed"
 
 
 def parse_command(payload: bytes) -> Command | None:

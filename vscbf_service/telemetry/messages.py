@@ -132,7 +132,7 @@ STATUS_FIELDS: Mapping[str, str] = {
     "uptime_s": "time since the telemetry session opened [s]",
     "zid": "the service's Zenoh ID",
     "peers": "Zenoh IDs of the connected peers",
-    "commands_enabled": "whether vscbf/<robot>/cmd is subscribed",
+    "commands_enabled": "whether vscbf/<robot>/cmd/<identity> is subscribed",
     "service": "the service's own status fields (set_status)",
     "telemetry": "the publisher's counters (TelemetryCounters)",
     "last_state": "the latest vscbf.state/1 message, or null",
@@ -146,11 +146,12 @@ CONFIG_FIELDS: Mapping[str, str] = {
     "telemetry": "the telemetry configuration, without operators or file paths",
 }
 
-#: ``vscbf.cmd/1``: a command put on ``vscbf/<robot>/cmd`` (or just the word as text).
+#: ``vscbf.cmd/1``: a command put on ``vscbf/<robot>/cmd/<identity>`` (or just the word as
+#: text). The sender is the key's last chunk (admitted only from that identity); a
+#: ``sender`` field, as earlier versions sent, is ignored.
 COMMAND_FIELDS: Mapping[str, str] = {
     "schema": '"vscbf.cmd/1" (optional)',
     "command": "pause, resume, stop or start",
-    "sender": "the sender's identity, for the audit (optional; its certificate admits it)",
 }
 
 

@@ -29,7 +29,15 @@ import numpy as np
 
 from vscbf_service.config.telemetry import TelemetryConfig
 from vscbf_service.telemetry.access import zenoh_config
-from vscbf_service.telemetry.commands import Command, CommandInbox, command_sender, parse_command
+from vscbf_service.telemetry.commands import (
+    NOT_A_COMMAND,
+    NOT_AN_OPERATOR,
+    Command,
+    CommandInbox,
+    parse_command,
+    refusal_message,
+    unauthenticated_reason,
+)
 from vscbf_service.telemetry.messages import (
     SCHEMA_CONFIG,
     SCHEMA_IMAGE,
@@ -130,9 +138,14 @@ class TelemetryPublisher:
         self._service_status: dict[str, Any] = {}
         self._last_state: dict[str, Any] | None = None
         self._commands = CommandInbox()
-        #: refused commands not yet reported: the count, and when the last report went out
+        #: refused commands not yet reported: the count by reason and by (verified) sender,
+        #: and when the last report went out
         self._refused_pending = 0
+        self._refused_reasons: dict[str, int] = {}
+        self._refused_senders: dict[str, int] = {}
         self._refused_reported_s = -math.inf
+        self._cmd_prefix = cfg.key("cmd/")
+        self._operators = frozenset(cfg.operator_identities)
         #: what was received on cmd, for the service's own record (events.jsonl, the journal)
         self._audit: deque[dict[str, Any]] = deque(maxlen=256)
         self._in_flight = 0
@@ -346,8 +359,10 @@ class TelemetryPublisher:
     def take_audit(self) -> list[dict[str, Any]]:
         """The commands received since the last call, for the service's record.
 
-        ``{command, sender, accepted: true}`` each, and ``{count, accepted: false}`` for
-        refusals (counted, at most one a second).
+        ``{command, sender, accepted: true}`` each (``sender``: the identity of the key
+        it came on), and ``{count, reasons, senders, accepted: false}`` for refusals
+        (counted, at most one a second; ``reasons``: count by why, ``senders``: count by
+        verified identity, none for the unauthenticated ones).
         """
         with self._cv:
             out = list(self._audit)
@@ -396,38 +411,54 @@ class TelemetryPublisher:
         log.log(level, "telemetry %s failed: %s", what, error)
 
     def _on_command(self, sample: zenoh.Sample) -> None:
-        # Runs on a Zenoh thread: decode and queue only (no Zenoh calls, no waiting). Only
-        # operator-role peers get here (the access control drops everyone else's puts).
-        payload = sample.payload.to_bytes()
-        command = parse_command(payload)
-        sender = command_sender(payload)
-        if command is not None:
-            self._commands.push(command)  # before it is counted: a counted command can be polled
+        # Runs on a Zenoh thread: decode and queue only (no Zenoh calls, no waiting). The
+        # access control admits a put on cmd/<identity> only from that identity: the
+        # sender is the key's last chunk, never what the payload says.
+        identity = str(sample.key_expr).removeprefix(self._cmd_prefix)
+        if identity not in self._operators:  # e.g. a wildcard key: nobody's, never acted on
+            self._refuse(NOT_AN_OPERATOR, None)
+            return
+        command = parse_command(sample.payload.to_bytes())
+        if command is None:
+            self._refuse(NOT_A_COMMAND, identity)
+            return
+        self._commands.push(command)  # before it is counted: a counted command can be polled
+        entry = {"command": command.value, "sender": identity, "accepted": True}
         with self._cv:
-            self._n["commands_received" if command is not None else "commands_rejected"] += 1
-            if command is None:
-                self._refused_pending += 1
-        if command is not None:
-            entry = {"command": command.value, "sender": sender, "accepted": True}
-            with self._cv:
-                self._audit.append(entry)
-            self.publish_event("command", f"received {command.value} from {sender}", data=entry)
-        else:
-            log.warning("command refused (not pause, resume, stop or start) from %s", sender)
+            self._n["commands_received"] += 1
+            self._audit.append(entry)
+        self.publish_event("command", f"received {command.value} from {identity}", data=entry)
+        self._report_refused()
+
+    def _on_unauthenticated(self, _sample: zenoh.Sample) -> None:
+        # The plain vscbf/<robot>/cmd: anyone may put there; nothing is ever acted on.
+        self._refuse(unauthenticated_reason(self.cfg.robot), None)
+
+    def _refuse(self, reason: str, sender: str | None) -> None:
+        log.debug("command refused (%s) from %s", reason, sender or "an unauthenticated peer")
+        with self._cv:
+            self._n["commands_rejected"] += 1
+            self._refused_pending += 1
+            self._refused_reasons[reason] = self._refused_reasons.get(reason, 0) + 1
+            if sender is not None:
+                self._refused_senders[sender] = self._refused_senders.get(sender, 0) + 1
         self._report_refused()
 
     def _report_refused(self, force: bool = False) -> None:
-        """One ``commands_refused`` event a second at most, with the count (a flood is one event/s)."""
+        """One ``commands_refused`` event a second at most, with the counts (a flood is one event/s)."""
         now = self._clock()
         with self._cv:
             if not self._refused_pending or (not force and now - self._refused_reported_s < 1.0):
                 return
             count, self._refused_pending = self._refused_pending, 0
+            reasons, self._refused_reasons = self._refused_reasons, {}
+            senders, self._refused_senders = self._refused_senders, {}
             self._refused_reported_s = now
-            self._audit.append({"count": count, "accepted": False})
-        self.publish_event("commands_refused",
-                           f"{count} command(s) refused: not pause, resume, stop or start",
-                           level="warning", data={"count": count, "accepted": False})
+            entry = {"count": count, "reasons": reasons, "senders": senders, "accepted": False}
+            self._audit.append(entry)
+        log.debug("%s", refusal_message(count, reasons))  # the service's record logs it
+        self.publish_event("commands_refused", refusal_message(count, reasons), level="warning",
+                           data=entry)
 
     def _run(self) -> None:
         import zenoh
@@ -456,8 +487,9 @@ class TelemetryPublisher:
             config_q = session.declare_queryable(self.cfg.key("config"), zenoh.handlers.RingChannel(16))
             declared.append(config_q)
             if self.cfg.commands_enabled:
-                # A callback, for latency: it only parses and queues (see _on_command).
-                declared.append(session.declare_subscriber(self.cfg.key("cmd"), self._on_command))
+                # Callbacks, for latency: they only parse and queue (see _on_command).
+                declared.append(session.declare_subscriber(self.cfg.key("cmd/*"), self._on_command))
+                declared.append(session.declare_subscriber(self.cfg.key("cmd"), self._on_unauthenticated))
         except Exception as error:  # a Zenoh failure must never reach the control loop
             self._error = error
             log.error("telemetry for %s is off: cannot open the Zenoh session: %s", self.cfg.robot, error)
