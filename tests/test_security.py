@@ -27,7 +27,7 @@ from vscbf_service.config.telemetry import TelemetryConfig
 from vscbf_service.errors import ConfigError
 from vscbf_service.telemetry import Command, TelemetryPublisher
 from vscbf_service.telemetry.access import check_zenoh_config
-from vscbf_service.telemetry.certs import SERVICE_CN, common_name
+from vscbf_service.telemetry.certs import SERVICE_CN, common_name, init_certs
 
 WAIT_S = 10.0
 SETTLE_S = 0.5  # after the forgers' puts, before the subscriber's inbox is judged
@@ -128,9 +128,9 @@ def test_an_operator_can_stop_pause_resume_and_start_and_a_viewer_cannot(certs):
         sub = viewer.declare_subscriber("vscbf/ur3/event", events)
         try:
             assert wait_for(lambda: _connected(viewer) and _connected(operator), WAIT_S)
-            for word in ("pause", "stop", "start"):
-                viewer.put("vscbf/ur3/cmd", json.dumps({"schema": "vscbf.cmd/1", "command": word,
-                                                        "sender": "operator-alice"}))  # a claim
+            for word in ("pause", "stop", "start"):  # on the operator's key, with its name: a claim
+                viewer.put("vscbf/ur3/cmd/operator-alice", json.dumps(
+                    {"schema": "vscbf.cmd/1", "command": word, "sender": "operator-alice"}))
             time.sleep(SETTLE_S)
             # A query on the viewer's connection is answered after its puts were processed.
             status = query_json(viewer, "vscbf/ur3/status")["vscbf/ur3/status"]
@@ -139,8 +139,8 @@ def test_an_operator_can_stop_pause_resume_and_start_and_a_viewer_cannot(certs):
             assert pub.poll_command() is None and not pub.stop_requested
 
             def send(word: str) -> None:
-                operator.put("vscbf/ur3/cmd", json.dumps({"schema": "vscbf.cmd/1", "command": word,
-                                                          "sender": "operator-alice"}))
+                operator.put("vscbf/ur3/cmd/operator-alice",
+                             json.dumps({"schema": "vscbf.cmd/1", "command": word}))
 
             send("pause")
             assert wait_for(lambda: pub.counters.commands_received == 1, WAIT_S)
@@ -177,7 +177,7 @@ def test_refused_commands_are_one_event_a_second_with_a_count(certs):
             assert wait_for(lambda: _connected(viewer) and _connected(operator), WAIT_S)
             t0 = time.monotonic()
             for i in range(500):
-                operator.put("vscbf/ur3/cmd", f"launch-{i}")
+                operator.put("vscbf/ur3/cmd/operator-alice", f"launch-{i}")
             assert wait_for(lambda: pub.counters.commands_rejected == 500, WAIT_S)
             elapsed = time.monotonic() - t0
             time.sleep(1.5)  # the last count goes out within a second
@@ -185,10 +185,152 @@ def test_refused_commands_are_one_event_a_second_with_a_count(certs):
             refused = [e for e in refused if e["kind"] == "commands_refused"]
             assert sum(e["data"]["count"] for e in refused) == 500
             assert len(refused) <= elapsed + 3, (len(refused), elapsed)
+            # each report says why and who (the verified identity)
+            assert sum(e["data"]["reasons"]["not pause, resume, stop or start"] for e in refused) == 500
+            assert sum(e["data"]["senders"]["operator-alice"] for e in refused) == 500
         finally:
             sub.undeclare()
             viewer.close()
             operator.close()
+
+
+@pytest.fixture(scope="module")
+def two_operators(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A CA, the service, operator-alice, operator-bob and viewer-eve."""
+    directory = tmp_path_factory.mktemp("certs2")
+    init_certs(directory, operators=("alice", "bob"), viewers=("eve",))
+    return directory
+
+
+OPERATORS = ("operator-alice", "operator-bob")
+UNAUTHENTICATED = "unauthenticated: commands go on vscbf/ur3/cmd/<identity>"
+
+
+def _cmd(word: str, **fields: str) -> str:
+    return json.dumps({"schema": "vscbf.cmd/1", "command": word, **fields})
+
+
+def _counts(session: zenoh.Session) -> tuple[int, int]:
+    """commands (received, rejected), asked on ``session``'s connection: answered after its puts."""
+    telemetry = query_json(session, "vscbf/ur3/status")["vscbf/ur3/status"]["telemetry"]
+    return telemetry["commands_received"], telemetry["commands_rejected"]
+
+
+def test_an_operator_cannot_send_a_command_as_another_operator(two_operators):
+    port = free_port()
+    with tls_service(two_operators, port, commands_enabled=True, operator_identities=OPERATORS) as pub:
+        alice = tls_peer(two_operators, port, "operator-alice")
+        bob = tls_peer(two_operators, port, "operator-bob")
+        try:
+            assert wait_for(lambda: _connected(alice) and _connected(bob), WAIT_S)
+            # On bob's key, with bob's name in the payload too: dropped by the access control.
+            for word in ("stop", "pause", "start"):
+                alice.put("vscbf/ur3/cmd/operator-bob", _cmd(word, sender="operator-bob"))
+            assert _counts(alice) == (0, 0)
+            assert pub.poll_command() is None and not pub.stop_requested and pub.take_audit() == []
+            # bob's own key is bob's: the same command from bob is taken (the key is not dead).
+            bob.put("vscbf/ur3/cmd/operator-bob", _cmd("pause"))
+            assert wait_for(lambda: pub.counters.commands_received == 1, WAIT_S)
+            assert pub.poll_command() is Command.PAUSE
+            assert pub.take_audit() == [{"command": "pause", "sender": "operator-bob", "accepted": True}]
+        finally:
+            alice.close()
+            bob.close()
+
+
+def test_a_command_is_recorded_with_the_identity_of_its_key_whatever_the_payload_claims(two_operators):
+    port = free_port()
+    with tls_service(two_operators, port, commands_enabled=True, operator_identities=OPERATORS) as pub:
+        alice = tls_peer(two_operators, port, "operator-alice")
+        viewer = tls_peer(two_operators, port, "viewer-eve")
+        events = Inbox()
+        sub = viewer.declare_subscriber("vscbf/ur3/event", events)
+        try:
+            assert wait_for(lambda: _connected(alice) and _connected(viewer), WAIT_S)
+            alice.put("vscbf/ur3/cmd/operator-alice", _cmd("pause", sender="operator-bob"))
+            assert wait_for(lambda: pub.counters.commands_received == 1, WAIT_S)
+            assert pub.poll_command() is Command.PAUSE
+            # the service's record (events.jsonl, the journal) and the published event
+            assert pub.take_audit() == [{"command": "pause", "sender": "operator-alice", "accepted": True}]
+            assert wait_for(lambda: any(e["kind"] == "command" for e in events.json("vscbf/ur3/event")),
+                            WAIT_S)
+            event = next(e for e in events.json("vscbf/ur3/event") if e["kind"] == "command")
+            assert event["data"]["sender"] == "operator-alice"
+            assert event["message"] == "received pause from operator-alice"
+            assert "operator-bob" not in json.dumps(event)
+        finally:
+            sub.undeclare()
+            alice.close()
+            viewer.close()
+
+
+def test_a_put_on_the_plain_cmd_key_is_refused_and_reported_as_an_event(two_operators):
+    port = free_port()
+    with tls_service(two_operators, port, commands_enabled=True, operator_identities=OPERATORS) as pub:
+        alice = tls_peer(two_operators, port, "operator-alice")
+        viewer = tls_peer(two_operators, port, "viewer-eve")
+        watcher = tls_peer(two_operators, port, "operator-bob")
+        everything = Inbox()
+        sub = watcher.declare_subscriber("vscbf/**", everything)
+        try:
+            assert wait_for(lambda: _connected(alice) and _connected(viewer) and _connected(watcher), WAIT_S)
+            time.sleep(SETTLE_S)
+            # An operator on the earlier interface, and a viewer: neither is acted on.
+            alice.put("vscbf/ur3/cmd", _cmd("stop", sender="operator-alice"))
+            assert _counts(alice) == (0, 1)
+            t0 = time.monotonic()
+            for word in ("stop", "pause", "start") * 100:
+                viewer.put("vscbf/ur3/cmd", word)
+            assert _counts(viewer) == (0, 301)
+            elapsed = time.monotonic() - t0
+            assert pub.poll_command() is None and not pub.stop_requested
+            time.sleep(1.5)  # the last count goes out within a second
+            refused = [e for e in everything.json("vscbf/ur3/event") if e["kind"] == "commands_refused"]
+            assert sum(e["data"]["count"] for e in refused) == 301
+            assert sum(e["data"]["reasons"][UNAUTHENTICATED] for e in refused) == 301
+            assert all(e["data"]["senders"] == {} and e["level"] == "warning" for e in refused)
+            assert UNAUTHENTICATED in refused[0]["message"]
+            assert len(refused) <= elapsed + 3, (len(refused), elapsed)  # rate-limited
+            audit = pub.take_audit()
+            assert [a["accepted"] for a in audit] == [False] * len(refused)
+            assert sum(a["count"] for a in audit) == 301
+            # the service does not pass anyone's commands on to other peers
+            assert not [k for k, *_ in everything.samples if "/cmd" in k]
+        finally:
+            sub.undeclare()
+            for session in (alice, viewer, watcher):
+                session.close()
+
+
+def test_a_viewer_cannot_put_on_any_command_key(two_operators):
+    port = free_port()
+    with tls_service(two_operators, port, commands_enabled=True, operator_identities=OPERATORS) as pub:
+        viewer = tls_peer(two_operators, port, "viewer-eve")
+        try:
+            assert wait_for(lambda: _connected(viewer), WAIT_S)
+            for key in ("vscbf/ur3/cmd/operator-alice", "vscbf/ur3/cmd/operator-bob",
+                        "vscbf/ur3/cmd/viewer-eve", "vscbf/ur3/cmd/*", "vscbf/ur3/cmd/**",
+                        "vscbf/ur3/**", "vscbf/ur3/cmd/operator-alice/x"):
+                viewer.put(key, _cmd("stop"))
+            assert _counts(viewer) == (0, 0)
+            assert pub.poll_command() is None and not pub.stop_requested and pub.take_audit() == []
+        finally:
+            viewer.close()
+
+
+def test_an_operator_gets_nothing_through_a_wildcard_key(two_operators):
+    """cmd/* names nobody: zenoh's access control allows a put only on a key its rule includes."""
+    port = free_port()
+    with tls_service(two_operators, port, commands_enabled=True, operator_identities=OPERATORS) as pub:
+        alice = tls_peer(two_operators, port, "operator-alice")
+        try:
+            assert wait_for(lambda: _connected(alice), WAIT_S)
+            for key in ("vscbf/ur3/cmd/*", "vscbf/ur3/cmd/**", "vscbf/ur3/**", "vscbf/ur3/cmd/operator-$*"):
+                alice.put(key, _cmd("stop"))
+            assert _counts(alice) == (0, 0)  # dropped before the service (else refused there)
+            assert pub.poll_command() is None and not pub.stop_requested and pub.take_audit() == []
+        finally:
+            alice.close()
 
 
 def test_the_config_reply_never_serves_the_operators_or_the_key_paths(certs):
@@ -391,16 +533,18 @@ def test_user_password_identities_admit_operators_and_refuse_everyone_else(tmp_p
                 client(user, password).close()
         viewer = client("viewer-dan", "pw2")
         try:
-            viewer.put("vscbf/ur3/cmd", "stop")
+            viewer.put("vscbf/ur3/cmd/operator-carol", "stop")
             status = query_json(viewer, "vscbf/ur3/status")["vscbf/ur3/status"]  # viewers may query
             assert status["telemetry"]["commands_received"] == 0 and not pub.stop_requested
+            assert status["telemetry"]["commands_rejected"] == 0
         finally:
             viewer.close()
         operator = client("operator-carol", "s3cret")
         try:
-            operator.put("vscbf/ur3/cmd", "pause")
+            operator.put("vscbf/ur3/cmd/operator-carol", '{"command": "pause", "sender": "viewer-dan"}')
             assert wait_for(lambda: pub.counters.commands_received == 1, WAIT_S)
             assert pub.poll_command() is Command.PAUSE
+            assert pub.take_audit() == [{"command": "pause", "sender": "operator-carol", "accepted": True}]
         finally:
             operator.close()
     finally:

@@ -296,8 +296,8 @@ def test_config_from_a_toml_table():
     assert cfg.commands_enabled and cfg.operator_identities == ("operator-alice",)
     assert cfg.zenoh_config == "/etc/vscbf/zenoh.json5"  # relative to the file
     subjects = zenoh_config_dict(cfg)["access_control"]["subjects"]
-    assert {"id": "vscbf-operators-tls", "cert_common_names": ["operator-alice"]} in subjects
-    assert {"id": "vscbf-operators-usrpwd", "usernames": ["operator-alice"]} in subjects
+    assert {"id": "vscbf-operator-0-tls", "cert_common_names": ["operator-alice"]} in subjects
+    assert {"id": "vscbf-operator-0-usrpwd", "usernames": ["operator-alice"]} in subjects
 
 
 @pytest.mark.parametrize(
@@ -321,6 +321,11 @@ def test_config_from_a_toml_table():
         ({"allowed_command_peers": ["a1b2"]}, "telemetry.allowed_command_peers", "not identities"),
         ({"operator_identities": ["a b"]}, "telemetry.operator_identities", "common name"),
         ({"operator_identities": ["*"]}, "telemetry.operator_identities", "common name"),
+        ({"operator_identities": ["a/b"]}, "telemetry.operator_identities", "key-expression chunk"),
+        ({"operator_identities": ["**"]}, "telemetry.operator_identities", "key-expression chunk"),
+        ({"operator_identities": ["@alice"]}, "telemetry.operator_identities", "not starting with @"),
+        ({"operator_identities": ["$*"]}, "telemetry.operator_identities", "key-expression chunk"),
+        ({"operator_identities": [""]}, "telemetry.operator_identities", "key-expression chunk"),
         ({"listn": []}, "telemetry.listn", "known: robot, mode, listen"),
     ],
 )
@@ -330,6 +335,22 @@ def test_config_errors_name_the_key(data, key, words):
     assert info.value.key == key
     assert str(info.value).startswith(f"config/service.toml: {key}: ")
     assert words in str(info.value)
+
+
+def test_every_accepted_identity_is_one_chunk_that_the_command_subscription_matches():
+    """The schema's identities, each as zenoh reads vscbf/<robot>/cmd/<identity>."""
+    from vscbf_service.config.telemetry import valid_identity
+
+    for identity in ("operator-alice", "alice@site.example", "op_b.2", "x" * 64):
+        assert valid_identity(identity)
+        key = zenoh.KeyExpr(f"vscbf/ur3/cmd/{identity}")
+        assert str(key) == f"vscbf/ur3/cmd/{identity}"  # canonical: one chunk, as written
+        assert zenoh.KeyExpr("vscbf/ur3/cmd/*").includes(key)
+        TelemetryConfig(operator_identities=(identity,))
+    for identity in ("@alice", "a/b", "*", "**", "$*", "a b", "", "x" * 65):
+        assert not valid_identity(identity)
+    # A leading @ is a verbatim chunk: the service's cmd/* would never see it.
+    assert not zenoh.KeyExpr("vscbf/ur3/cmd/*").intersects(zenoh.KeyExpr("vscbf/ur3/cmd/@alice"))
 
 
 def test_config_constructor_validates():
@@ -347,18 +368,33 @@ def test_access_control_admits_commands_only_from_the_operators(tmp_path):
     acl = zenoh_config_dict(cfg)["access_control"]
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     rules = {r["id"]: r for r in acl["rules"]}
-    cmd = rules["vscbf-command-ingress"]
-    assert cmd == {"id": "vscbf-command-ingress", "permission": "allow", "flows": ["ingress"],
-                   "messages": ["put"], "key_exprs": ["vscbf/ur3/cmd"]}
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    policies = {p["id"]: p for p in acl["policies"]}
+    # Each operator: put on its own key only, from its common name or its user name.
+    for n, identity in enumerate(("operator-a", "op-b")):
+        assert rules[f"vscbf-command-ingress-{n}"] == {
+            "id": f"vscbf-command-ingress-{n}", "permission": "allow", "flows": ["ingress"],
+            "messages": ["put"], "key_exprs": [f"vscbf/ur3/cmd/{identity}"]}
+        assert subjects[f"vscbf-operator-{n}-tls"] == {"id": f"vscbf-operator-{n}-tls",
+                                                       "cert_common_names": [identity]}
+        assert subjects[f"vscbf-operator-{n}-usrpwd"] == {"id": f"vscbf-operator-{n}-usrpwd",
+                                                          "usernames": [identity]}
+        assert policies[f"vscbf-commands-{n}"] == {
+            "id": f"vscbf-commands-{n}", "rules": [f"vscbf-command-ingress-{n}"],
+            "subjects": [f"vscbf-operator-{n}-tls", f"vscbf-operator-{n}-usrpwd"]}
+    # The plain key: anyone may put (the service records it as refused); commands are
+    # never passed on to other peers.
+    assert rules["vscbf-unauthenticated-command-ingress"]["key_exprs"] == ["vscbf/ur3/cmd"]
+    assert policies["vscbf-unauthenticated-commands"]["subjects"] == ["vscbf-anyone"]
+    assert rules["vscbf-command-egress"]["permission"] == "deny"
+    assert rules["vscbf-command-egress"]["key_exprs"] == ["vscbf/ur3/cmd", "vscbf/ur3/cmd/**"]
     assert "put" not in rules["vscbf-monitor-ingress"]["messages"]
     assert rules["vscbf-egress"]["flows"] == ["egress"]
-    subjects = {s["id"]: s for s in acl["subjects"]}
-    assert subjects["vscbf-operators-tls"] == {"id": "vscbf-operators-tls",
-                                               "cert_common_names": ["operator-a", "op-b"]}
-    assert subjects["vscbf-operators-usrpwd"]["usernames"] == ["operator-a", "op-b"]
     assert not [s for s in acl["subjects"] if "zids" in s]
-    policies = {p["id"]: p for p in acl["policies"]}
-    assert policies["vscbf-commands"]["subjects"] == ["vscbf-operators-tls", "vscbf-operators-usrpwd"]
+    # Commands off: no put on any command key is admitted.
+    off = access_control(TelemetryConfig(operator_identities=("operator-a",)))
+    assert not [r for r in off["rules"] if r["permission"] == "allow" and "put" in r["messages"]
+                and r["flows"] == ["ingress"]]
     zenoh_config(cfg)  # zenoh 1.x accepts the section
 
 
@@ -613,7 +649,7 @@ def test_commands_when_enabled_stop_wins_and_other_peers_are_refused(port, tmp_p
         assert zenoh_config_dict(pub.cfg)["access_control"]["enabled"]
         # A viewer's certificate: its puts are refused by Zenoh access control.
         intruder = tls_session(certs, port, "viewer-eve")
-        cmd = intruder.declare_publisher("vscbf/ur3/cmd")
+        cmd = intruder.declare_publisher(f"vscbf/ur3/cmd/{OPERATOR}")
         try:
             cmd.put("stop")
             counters = _cmd_counters(intruder)  # monitors may still query
@@ -624,7 +660,7 @@ def test_commands_when_enabled_stop_wins_and_other_peers_are_refused(port, tmp_p
         assert pub.poll_command() is None and not pub.stop_requested
 
         operator = tls_session(certs, port, OPERATOR)
-        cmd = operator.declare_publisher("vscbf/ur3/cmd")
+        cmd = operator.declare_publisher(f"vscbf/ur3/cmd/{OPERATOR}")
         try:
             assert wait_for(lambda: cmd.matching_status.matching)
             cmd.put("pause")
@@ -646,6 +682,33 @@ def test_commands_when_enabled_stop_wins_and_other_peers_are_refused(port, tmp_p
             operator.close()
     finally:
         assert pub.close(WAIT_S)
+
+
+class _Sample:
+    """What the command callbacks read of a zenoh sample."""
+
+    def __init__(self, key: str, payload: bytes):
+        self.key_expr = key
+        self.payload = zenoh.ZBytes(payload)
+
+
+def test_the_sender_is_the_key_and_a_key_that_names_no_operator_is_refused():
+    """The callbacks themselves (zenoh's access control already drops what is not an operator's)."""
+    pub = TelemetryPublisher(TelemetryConfig(operator_identities=(OPERATOR, "operator-bob")),
+                             clock=lambda: 0.0)  # the first refusal is reported at once, the rest held
+    pub._on_command(_Sample(f"vscbf/ur3/cmd/{OPERATOR}", b'{"command": "pause", "sender": "operator-bob"}'))
+    for key in ("vscbf/ur3/cmd/*", "vscbf/ur3/cmd/viewer-eve", "vscbf/ur3/cmd/operator-bob/x"):
+        pub._on_command(_Sample(key, b"stop"))
+    pub._on_unauthenticated(_Sample("vscbf/ur3/cmd", b"stop"))
+    pub._report_refused(force=True)
+    assert pub.poll_command() is Command.PAUSE and not pub.stop_requested
+    assert pub.take_audit() == [
+        {"command": "pause", "sender": OPERATOR, "accepted": True},
+        {"count": 1, "reasons": {"not on an operator's key": 1}, "senders": {}, "accepted": False},
+        {"count": 3, "reasons": {"not on an operator's key": 2,
+                                 "unauthenticated: commands go on vscbf/ur3/cmd/<identity>": 1},
+         "senders": {}, "accepted": False}]
+    assert pub.close()
 
 
 # --------------------------------------------------------------------------- failures, exit
@@ -707,7 +770,7 @@ def test_interpreter_exits_with_an_open_publisher_and_a_connected_monitor(port, 
         with closing(tls_session(tmp_path, port, OPERATOR)) as mon:
             inbox = Inbox()
             sub = mon.declare_subscriber("vscbf/ur3/**", inbox)
-            cmd = mon.declare_publisher("vscbf/ur3/cmd")
+            cmd = mon.declare_publisher(f"vscbf/ur3/cmd/{OPERATOR}")
             try:
                 assert wait_for(lambda: inbox.count("vscbf/ur3/event") >= 1)
                 assert wait_for(lambda: cmd.matching_status.matching)

@@ -59,7 +59,7 @@ def is_loopback_endpoint(endpoint: str) -> bool:
 def valid_identity(identity: str) -> bool:
     """Whether ``identity`` can be an operator's: 1 to 64 of letters, digits, ``_ . @ -``,
     not starting with ``@`` (one key-expression chunk: ``vscbf/<robot>/cmd/<identity>``)."""
-    return bool(_IDENTITY.match(identity)) and identity not in (".", "..")
+    return bool(_IDENTITY.match(identity))
 
 
 def _problem(v: Mapping[str, Any]) -> tuple[str, str] | None:
