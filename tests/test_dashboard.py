@@ -513,9 +513,22 @@ def test_command_reaches_the_service_through_its_access_control():
         assert status == 202 and json.loads(body) == {"robot": "ur3", "command": "pause", "sent": True}
         assert wait_for(lambda: robot.pub.counters.commands_received == 1)
         assert robot.pub.poll_command() is not None
+        # sent on the dashboard's own key; the service names the sender from it
+        assert robot.pub.take_audit() == [{"command": "pause", "sender": OPERATOR, "accepted": True}]
         kinds = [e["kind"] for e in poll(dash, "ur3")["robot"]["events"]]
         assert "command_sent" in kinds
         assert wait_for(lambda: any(e["kind"] == "command" for e in poll(dash, "ur3")["robot"]["events"]))
+
+
+def test_a_dashboard_without_an_identity_sends_no_command():
+    from vscbf_service.dashboard.errors import DashboardError
+    from vscbf_service.dashboard.link import ZenohLink
+    from vscbf_service.telemetry import Command
+
+    cfg = DashboardConfig(connect=("tcp/127.0.0.1:7447",), port=0)
+    link = ZenohLink(cfg, Fleet(FleetLimits()))
+    with pytest.raises(DashboardError, match=r"no identity.*vscbf/ur3/cmd/<identity>"):
+        link.send_command("ur3", Command.STOP)
 
 
 def test_a_viewer_dashboard_cannot_command_even_with_the_operators_zid_and_name():

@@ -282,6 +282,9 @@ def test_pause_and_resume_commands_hold_the_arm_and_stop_always_wins(harness):
     assert h.service.task.phase == "stopped" and h.service.task.failure == "stopped by command"
 
 
+UNAUTHENTICATED = "unauthenticated: commands go on vscbf/ur3/cmd/<identity>"
+
+
 def test_every_command_and_its_sender_is_in_the_run_record_and_the_journal(harness, caplog):
     from vscbf_service.telemetry import Command
 
@@ -289,7 +292,8 @@ def test_every_command_and_its_sender_is_in_the_run_record_and_the_journal(harne
     h.wait_for(lambda: moving(h), 10, "moving")
     with caplog.at_level(logging.INFO, logger="vscbf.service"):
         h.telemetry.audit += [{"command": "pause", "sender": "operator-alice", "accepted": True},
-                              {"count": 37, "accepted": False}]
+                              {"count": 37, "senders": {"operator-alice": 7}, "accepted": False,
+                               "reasons": {UNAUTHENTICATED: 30, "not pause, resume, stop or start": 7}}]
         h.telemetry.commands.append(Command.PAUSE)
         h.wait_for(lambda: h.service.paused, 2, "paused")
         h.telemetry.commands.append(Command.STOP)
@@ -299,6 +303,10 @@ def test_every_command_and_its_sender_is_in_the_run_record_and_the_journal(harne
     assert cmd["data"]["sender"] == "operator-alice" and cmd["data"]["command"] == "pause"
     refused = next(e for e in events if e["kind"] == "commands_refused")
     assert refused["data"]["count"] == 37 and refused["level"] == "warning"
+    assert refused["data"]["reasons"][UNAUTHENTICATED] == 30
+    assert refused["data"]["senders"] == {"operator-alice": 7}
+    assert refused["message"] == \
+        f"37 command(s) refused: 30 {UNAUTHENTICATED}; 7 not pause, resume, stop or start"
     assert any("received pause from operator-alice" in r.getMessage() for r in caplog.records)
     # Not published again: the publisher has put it on telemetry already.
     assert not [k for k, _, _ in h.telemetry.events if k in ("command", "commands_refused")]

@@ -57,8 +57,11 @@ def is_loopback_endpoint(endpoint: str) -> bool:
 
 
 def valid_identity(identity: str) -> bool:
-    """Whether ``identity`` can be an operator's: 1 to 64 of letters, digits, ``_ . @ -``,
-    not starting with ``@`` (one key-expression chunk: ``vscbf/<robot>/cmd/<identity>``)."""
+    """Whether ``identity`` can be an operator's: one key-expression chunk.
+
+    1 to 64 of letters, digits, ``_ . @ -``, not starting with ``@``: its commands go on
+    ``vscbf/<robot>/cmd/<identity>``.
+    """
     return bool(_IDENTITY.match(identity))
 
 

@@ -180,7 +180,8 @@ class ZenohLink:
             raise DashboardError(f"{command.value} not sent to {robot}: the Zenoh session is not open")
         payload = json.dumps({"schema": SCHEMA_CMD, "command": command.value})
         try:
-            session.put(f"vscbf/{robot}/cmd/{self._identity}", payload, encoding=zenoh.Encoding.APPLICATION_JSON,
+            session.put(f"vscbf/{robot}/cmd/{self._identity}", payload,
+                        encoding=zenoh.Encoding.APPLICATION_JSON,
                         congestion_control=zenoh.CongestionControl.BLOCK,
                         priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
         except Exception as error:  # zenoh's own error type

@@ -76,8 +76,8 @@ from vscbf_service.runtime.camera_thread import CameraThread, FrameSlot
 from vscbf_service.runtime.sdnotify import SystemdNotifier
 from vscbf_service.task.sequencer import FINAL_PHASES, TaskSequencer, TaskStep
 from vscbf_service.telemetry import Command, CycleContext, TelemetryPublisher
-from vscbf_service.telemetry.thumbnail import ImageWorker
 from vscbf_service.telemetry.commands import refusal_message
+from vscbf_service.telemetry.thumbnail import ImageWorker
 
 log = logging.getLogger("vscbf.service")
 

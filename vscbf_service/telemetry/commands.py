@@ -13,8 +13,15 @@ import threading
 
 from vscbf_service.telemetry.messages import SCHEMA_CMD
 
-__all__ = ["NOT_A_COMMAND", "NOT_AN_OPERATOR", "Command", "CommandInbox", "parse_command",
-           "refusal_message", "unauthenticated_reason"]
+__all__ = [
+    "NOT_AN_OPERATOR",
+    "NOT_A_COMMAND",
+    "Command",
+    "CommandInbox",
+    "parse_command",
+    "refusal_message",
+    "unauthenticated_reason",
+]
 
 #: why a command from an operator is refused: its payload is none of the commands
 NOT_A_COMMAND = "not pause, resume, stop or start"
