@@ -624,19 +624,23 @@ def _cmd_counters(session: zenoh.Session) -> dict[str, int]:
 def test_commands_are_off_by_default(port):
     with publisher(port) as pub, monitor(port) as mon:
         cmd = mon.declare_publisher("vscbf/ur3/cmd")
+        own = mon.declare_publisher(f"vscbf/ur3/cmd/{OPERATOR}")
         state = mon.declare_subscriber("vscbf/ur3/state", Inbox())
         try:
             pub.publish_state(make_step(), CTX)
-            # Nobody subscribes to cmd: the monitor's publisher never matches.
+            # Nobody subscribes to a command key: the monitor's publishers never match.
             assert wait_for(lambda: len(query_json(mon, "vscbf/ur3/status")["vscbf/ur3/status"]["peers"]) > 0)
-            assert not cmd.matching_status.matching
+            assert not cmd.matching_status.matching and not own.matching_status.matching
             for word in ("stop", "pause"):
                 cmd.put(word)
+                own.put(word)
             # A query on the same connection is answered after the puts have been processed.
-            assert _cmd_counters(mon)["commands_received"] == 0
-            assert pub.poll_command() is None and not pub.stop_requested
+            counters = _cmd_counters(mon)
+            assert counters["commands_received"] == 0 and counters["commands_rejected"] == 0
+            assert pub.poll_command() is None and not pub.stop_requested and pub.take_audit() == []
         finally:
             state.undeclare()
+            own.undeclare()
             cmd.undeclare()
 
 
