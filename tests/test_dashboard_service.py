@@ -373,6 +373,9 @@ def test_the_stop_button_stops_the_arm_and_the_service(stack, page, shots):
     kinds = [(e["kind"], e["message"]) for e in events]
     stop = [e for e in events if e["kind"] == "stop"]
     assert len(stop) == 1 and stop[0]["message"] == "stop command", kinds
+    # the run record names the sender that the transport authenticated (the key's identity)
+    received = [e for e in events if e["kind"] == "command"]
+    assert [(e["data"]["command"], e["data"]["sender"]) for e in received] == [("stop", OPERATOR)], kinds
     assert any(k == "stopped" and "stopped by command" in m for k, m in kinds), kinds
     assert kinds[-1][0] == "exit", kinds
     summary = stack.service.summary()
