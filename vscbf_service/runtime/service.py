@@ -76,6 +76,7 @@ from vscbf_service.runtime.camera_thread import CameraThread, FrameSlot
 from vscbf_service.runtime.sdnotify import SystemdNotifier
 from vscbf_service.task.sequencer import FINAL_PHASES, TaskSequencer, TaskStep
 from vscbf_service.telemetry import Command, CycleContext, TelemetryPublisher
+from vscbf_service.telemetry.commands import refusal_message
 from vscbf_service.telemetry.thumbnail import ImageWorker
 
 log = logging.getLogger("vscbf.service")
@@ -429,7 +430,7 @@ class Service:
                     self.event("command", f"received {entry['command']} from {entry['sender']}",
                                publish=False, **entry)
                 else:
-                    self.event("commands_refused", f"{entry['count']} command(s) refused",
+                    self.event("commands_refused", refusal_message(entry["count"], entry.get("reasons", {})),
                                level="warning", publish=False, **entry)
             # one command a pass: a stop stays pending in the inbox ("stop always wins")
             cmd = self.telemetry.poll_command()
