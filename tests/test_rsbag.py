@@ -45,7 +45,7 @@ def drain(pipe, limit=100):
     for _ in range(limit):
         try:
             out.append(pipe.wait_for_frames(1000))
-        except RuntimeError:
+        except rs.EndOfRecording:  # a RecordingError (a RuntimeError too) for a bad file goes on up
             return out
     raise AssertionError("playback did not end")
 
@@ -146,8 +146,8 @@ def assert_clear_error(path, match):
     with pytest.raises(CameraError, match=match) as info:
         read_all(path)
     assert str(path) in str(info.value)
-    # not a RuntimeError: pyrealsense2-style loops end on RuntimeError, corruption must not
-    assert not isinstance(info.value, RuntimeError)
+    assert isinstance(info.value, RuntimeError)  # as pyrealsense2 raises for a file it cannot play
+    assert not isinstance(info.value, rs.EndOfRecording)
 
 
 @pytest.fixture(scope="module")

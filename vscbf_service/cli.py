@@ -126,6 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="camera rates to try for max_rate_hz [Hz] (default 30 60 90 120 150 200 250)")
     svc.set_defaults(func=_cmd_bench_service)
     importlib.import_module("sim.experiment_cli").register_bench(bench_sub)
+    importlib.import_module("drivers.camera.bench").register_bench(bench_sub)
 
     for name in _SUBCOMMAND_MODULES:
         importlib.import_module(name).register(sub)

@@ -5,11 +5,13 @@ The two container readers (:mod:`._ros1`, :mod:`._rosbag2`) turn a file into a
 a generator of decoded frames (:class:`RawFrame`) in recording order. The
 pyrealsense2-like surface (:mod:`.rsbag`) and the camera source are built on that.
 
-Every problem with a file is a :class:`RecordingError` (a :class:`CameraError`) naming
-the file. It is deliberately not a ``RuntimeError``: code written for pyrealsense2
-ends its playback loop on ``RuntimeError``, and a corrupt file must not pass for the
-end of one. The end itself is :class:`EndOfRecording`, a ``RuntimeError`` as in
-pyrealsense2.
+Every problem with a file is a :class:`RecordingError` naming the file: a
+:class:`CameraError` (the project's hierarchy) and a ``RuntimeError``, which is what
+pyrealsense2 raises for a file it cannot play, so code written for pyrealsense2
+catches it where it caught pyrealsense2's. The end of a file is
+:class:`EndOfRecording`, a RecordingError too (pyrealsense2 raises ``RuntimeError``
+"Frame didn't arrive"); code that must tell a corrupt file from its end catches
+EndOfRecording first.
 """
 
 from __future__ import annotations
@@ -27,8 +29,11 @@ import numpy as np
 from vscbf_service.errors import CameraError
 
 
-class RecordingError(CameraError):
-    """A recording is missing, empty, truncated, corrupt, or in a layout that is not supported."""
+class RecordingError(CameraError, RuntimeError):
+    """A recording is missing, empty, truncated, corrupt, or in a layout that is not supported.
+
+    A ``RuntimeError`` as well, as pyrealsense2's errors for such files are.
+    """
 
     def __init__(self, path: str | Path, problem: str):
         self.path = str(path)
@@ -36,7 +41,7 @@ class RecordingError(CameraError):
         super().__init__(f"{self.path}: {problem}")
 
 
-class EndOfRecording(RecordingError, RuntimeError):  # noqa: N818 - an end, not an error
+class EndOfRecording(RecordingError):  # noqa: N818 - an end, not an error
     """Playback reached the end of the file (pyrealsense2 raises ``RuntimeError`` here too)."""
 
 
@@ -245,7 +250,10 @@ def unpack_rows(
     wire = np.dtype(dtype).newbyteorder(">" if big_endian else "<")
     pixels = np.ascontiguousarray(rows).view(wire)
     pixels = pixels.astype(dtype, copy=False).reshape((h, w, channels) if channels > 1 else (h, w))
-    return check_image(path, spec, np.array(pixels), where)
+    if not pixels.flags.aligned:  # a view of the message at an odd offset: copy, as numpy prefers
+        pixels = pixels.copy()
+    # otherwise a read-only view of the decoded message (the buffer stays alive with it)
+    return check_image(path, spec, pixels, where)
 
 
 def parse_key_values(text: str) -> dict[str, str]:

@@ -15,11 +15,17 @@ deserializer refuses, so Image messages are parsed here field by field.
 from __future__ import annotations
 
 import contextlib
+import functools
+import heapq
+import os
 import re
 import struct
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+
+import lz4.block
+import lz4.frame
 
 from drivers.camera._recording import (
     OPTION_TOPIC,
@@ -45,10 +51,90 @@ MIN_FILE_VERSION = 3
 _U32 = struct.Struct("<I")
 
 
-def _typestore() -> Any:
-    from rosbags.typesys import Stores, get_typestore
+_LZ4_MAGIC = b"\x04\x22\x4d\x18"
+#: LZ4 frame block sizes by the BD byte's size id [bytes]
+_LZ4_BLOCK_SIZES = {4: 1 << 16, 5: 1 << 18, 6: 1 << 20, 7: 1 << 22}
+_OP_MSG_DATA, _OP_CONNECTION = 2, 7
 
-    return get_typestore(Stores.ROS1_NOETIC)
+
+def lz4_frame_decompress(data: bytes) -> bytes:
+    """An LZ4 frame (a bag's LZ4 chunk) decompressed block by block.
+
+    librealsense writes independent blocks with no block checksums; decompressing
+    each with its known maximum size is about twice as fast as ``lz4.frame`` (which
+    grows its output and checks the content checksum). Other frames (linked blocks,
+    a dictionary) go to ``lz4.frame``.
+    """
+    if len(data) < 7 or data[:4] != _LZ4_MAGIC:
+        raise ValueError("not an LZ4 frame")
+    flags, bd = data[4], data[5]
+    independent, block_checksum = bool(flags & 0x20), bool(flags & 0x10)
+    block_size = _LZ4_BLOCK_SIZES.get((bd >> 4) & 0x7)
+    if not independent or flags & 0x01 or block_size is None:
+        return bytes(lz4.frame.decompress(data))
+    pos = 7 + (8 if flags & 0x08 else 0)
+    parts: list[bytes] = []
+    view = memoryview(data)
+    while True:
+        if pos + 4 > len(data):
+            raise ValueError("LZ4 frame ends early")
+        (size,) = _U32.unpack_from(data, pos)
+        pos += 4
+        if size == 0:
+            break
+        stored, size = bool(size & 0x80000000), size & 0x7FFFFFFF
+        if pos + size > len(data):
+            raise ValueError("LZ4 block ends early")
+        block = view[pos : pos + size]
+        parts.append(bytes(block) if stored else lz4.block.decompress(block, uncompressed_size=block_size))
+        pos += size + (4 if block_checksum else 0)
+    return parts[0] if len(parts) == 1 else b"".join(parts)
+
+
+def message_at(chunk: bytes, offset: int) -> tuple[int, memoryview]:
+    """``(connection id, message bytes)`` of the message data record at ``offset`` in a chunk.
+
+    Connection records before it (a bag may repeat them in chunks) are skipped.
+    """
+    view = memoryview(chunk)
+    pos = offset
+    while True:
+        (hlen,) = _U32.unpack_from(chunk, pos)
+        header_end = pos + 4 + hlen
+        op, conn = -1, -1
+        i = pos + 4
+        while i < header_end:
+            (flen,) = _U32.unpack_from(chunk, i)
+            field = chunk[i + 4 : i + 4 + flen]
+            if field.startswith(b"op="):
+                op = field[3]
+            elif field.startswith(b"conn="):
+                (conn,) = _U32.unpack_from(field, 5)
+            i += 4 + flen
+        (dlen,) = _U32.unpack_from(chunk, header_end)
+        start = header_end + 4
+        if start + dlen > len(chunk):
+            raise ValueError(f"record at {offset} runs past its chunk")
+        if op == _OP_CONNECTION:
+            pos = start + dlen
+            continue
+        if op != _OP_MSG_DATA or conn < 0:
+            raise ValueError(f"expected a message data record at chunk offset {offset}, found op {op}")
+        return conn, view[start : start + dlen]
+
+
+@functools.lru_cache(maxsize=8)
+def _typestore(extra: tuple[tuple[str, str], ...]) -> Any:
+    """Rosbags' ROS1 typestore with the bag's own message definitions ``(type, text)`` added.
+
+    Built once per set of definitions: building a typestore takes about 0.1 s.
+    """
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS1_NOETIC)
+    for msgtype, text in extra:
+        store.register(get_types_from_msg(text, msgtype))
+    return store
 
 
 class _Cursor:
@@ -74,7 +160,7 @@ class _Cursor:
         return bytes(self.take(self.u32())).decode("utf-8", errors="replace")
 
 
-def parse_image(path: Path, raw: bytes, where: str) -> dict[str, Any]:
+def parse_image(path: Path, raw: bytes | memoryview, where: str) -> dict[str, Any]:
     """The fields of a ROS1 sensor_msgs/Image (trailing bytes after ``data`` are ignored)."""
     c = _Cursor(path, raw, where)
     seq, sec, nsec = c.u32(), c.u32(), c.u32()
@@ -105,11 +191,14 @@ class Ros1Recording(Recording):
 
         self.path = path
         self._reader: Any = None
-        self._ts = _typestore()
+        self._fd = -1
+        self._ts = _typestore(())
         try:
             self._reader = Reader(path)
             self._reader.open()
+            self._fd = os.open(path, os.O_RDONLY)
         except Exception as error:  # rosbags' ReaderError and OS errors
+            self.close()
             raise self.error(f"not a readable ROS1 bag ({type(error).__name__}: {error})") from error
         try:
             self._read_static()
@@ -125,14 +214,16 @@ class Ros1Recording(Recording):
         out: dict[str, Any] = {}
         if not connections:
             return out
+        base = _typestore(())
+        own = {(c.msgtype, c.msgdef.data) for c in connections if c.msgtype not in base.types}
+        extra = tuple(sorted(own))
+        self._ts = _typestore(extra)
+        topics = {c.topic for c in connections}
         for conn, _t, raw in self._reader.messages(connections=connections):
-            if conn.topic in out:
-                continue
-            if conn.msgtype not in self._ts.types:
-                from rosbags.typesys import get_types_from_msg
-
-                self._ts.register(get_types_from_msg(conn.msgdef.data, conn.msgtype))
-            out[conn.topic] = self._ts.deserialize_ros1(raw, conn.msgtype)
+            if conn.topic not in out:
+                out[conn.topic] = self._ts.deserialize_ros1(raw, conn.msgtype)
+                if len(out) == len(topics):
+                    break
         return out
 
     def _read_static(self) -> None:
@@ -208,6 +299,14 @@ class Ros1Recording(Recording):
             spec = StreamSpec(kind, index, sensor, int(info.fps), fmt, intr, extrinsics)
             streams.append(spec)
             self._image_conns[topic] = (spec, conn)
+        counts = {topic: int(info.msgcount) for topic, info in self._reader.topics.items()}
+        for topic in sorted(topics):
+            m = STREAM_TOPIC.match(topic)
+            if m and m.group(5) == "info" and counts.get(topic[: -len("info")] + "image/data", 0) == 0:
+                raise self.error(
+                    f"stream {m.group(3)}_{m.group(4)} is recorded ({topic}) but has no frames "
+                    "(the recording stopped before its first frame?)"
+                )
         if not streams:
             raise self.error("no depth or colour frames in the recording")
         self.streams = tuple(streams)
@@ -219,14 +318,34 @@ class Ros1Recording(Recording):
             if m and m.group(3) == "Depth_Units" and (int(m.group(2)) in depth_sensors or not depth_sensors):
                 self.depth_units_m = f32(float(msg.data))
 
+    def _chunk(self, pos: int) -> bytes:
+        """The decompressed records of the chunk at file offset ``pos``."""
+        chunk = self._reader.chunks[pos]
+        data = os.pread(self._fd, chunk.datasize, chunk.datapos)
+        if len(data) != chunk.datasize:
+            raise self.error(f"chunk at byte {pos} ends early (truncated)")
+        if chunk.decompressor is lz4.frame.decompress:
+            return lz4_frame_decompress(data)
+        return chunk.decompressor(data)
+
     def frames(self) -> Iterator[RawFrame]:
-        """Decoded frames in recording order."""
-        conns = [conn for _spec, conn in self._image_conns.values()]
-        by_topic = {topic: spec for topic, (spec, _c) in self._image_conns.items()}
+        """Decoded frames in recording order (rosbags' order: by time, then connection).
+
+        Reads the chunks itself (rosbags' index says where each message is): LZ4
+        chunks are decompressed block by block, and the pixels are views of the
+        decompressed chunk, so a frame is decoded with no copy of its pixels.
+        """
+        by_id = {conn.id: (topic, spec) for topic, (spec, conn) in self._image_conns.items()}
+        indexes = [self._reader.indexes[cid] for cid in by_id]
+        chunk_pos, chunk = -1, b""
         try:
-            for conn, t, raw in self._reader.messages(connections=conns):
-                spec = by_topic[conn.topic]
-                where = f"{conn.topic} at {(t - self._start_ns) * 1e-9:.3f} s"
+            for entry in heapq.merge(*indexes):
+                if entry.chunk_pos != chunk_pos:
+                    chunk, chunk_pos = self._chunk(entry.chunk_pos), entry.chunk_pos
+                conn_id, raw = message_at(chunk, entry.offset)
+                topic, spec = by_id[conn_id]
+                t = int(entry.time) - self._start_ns
+                where = f"{topic} at {t * 1e-9:.3f} s"
                 img = parse_image(self.path, raw, where)
                 if (img["width"], img["height"]) != (spec.intrinsics.width, spec.intrinsics.height):
                     raise self.error(
@@ -234,10 +353,10 @@ class Ros1Recording(Recording):
                         f"{spec.intrinsics.width}x{spec.intrinsics.height}"
                     )
                 data = unpack_rows(self.path, spec, img["data"], img["step"], img["big_endian"], where)
-                yield RawFrame(spec, data, int(img["seq"]), float(img["stamp_ms"]), int(t - self._start_ns))
+                yield RawFrame(spec, data, int(img["seq"]), float(img["stamp_ms"]), t)
         except RecordingError:
             raise
-        except Exception as error:  # corrupt chunk, bad compression, short file deep in rosbags
+        except Exception as error:  # corrupt chunk, bad compression, short file
             raise self.error(
                 f"corrupt ROS1 bag while reading frames ({type(error).__name__}: {error})"
             ) from error
@@ -263,3 +382,6 @@ class Ros1Recording(Recording):
             with contextlib.suppress(Exception):  # a half-opened reader must not mask the real error
                 reader.close()
             self._reader = None
+        if getattr(self, "_fd", -1) >= 0:
+            os.close(self._fd)
+            self._fd = -1

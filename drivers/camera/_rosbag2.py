@@ -17,12 +17,18 @@ bgr8"``) and ``.../image/data/compressedDepth`` (``"16UC1; compressedDepth png"`
 
 from __future__ import annotations
 
+import collections
+import functools
+import os
 import re
 import sqlite3
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Union
 
+import deflate
 import numpy as np
 
 from drivers.camera._recording import (
@@ -59,15 +65,105 @@ def _database_size(header: bytes) -> int | None:
     return page_size * pages if pages and change == valid_for else None
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def unfiltered_gray_png(payload: np.ndarray) -> np.ndarray | None:
+    """A greyscale PNG whose rows are all unfiltered, decoded; None for any other PNG.
+
+    librealsense writes depth as 16-bit greyscale PNG with no row filter at zlib's
+    fastest level: such a file is an inflate (libdeflate, to the known size) and a
+    byte swap away from its pixels, about six times faster than a general PNG
+    decoder. Anything else (other filters, colour, interlacing) is left to OpenCV.
+    """
+    data = payload.tobytes()
+    if not data.startswith(_PNG_SIGNATURE):
+        return None
+    pos, header, idat = 8, None, []
+    while pos + 8 <= len(data):
+        length = int.from_bytes(data[pos : pos + 4], "big")
+        kind = data[pos + 4 : pos + 8]
+        body = data[pos + 8 : pos + 8 + length]
+        if len(body) != length:
+            return None
+        if kind == b"IHDR":
+            header = body
+        elif kind == b"IDAT":
+            idat.append(body)
+        elif kind == b"IEND":
+            break
+        pos += 12 + length
+    if header is None or len(header) != 13 or not idat:
+        return None
+    width, height = int.from_bytes(header[0:4], "big"), int.from_bytes(header[4:8], "big")
+    depth, colour, interlace = header[8], header[9], header[12]
+    if colour != 0 or interlace != 0 or depth not in (8, 16) or not width or not height:
+        return None
+    item = depth // 8
+    stride = 1 + width * item
+    try:
+        raw = deflate.zlib_decompress(b"".join(idat), stride * height)
+    except deflate.DeflateError:
+        return None  # let OpenCV say what is wrong
+    if len(raw) != stride * height:
+        return None
+    rows = np.frombuffer(raw, np.uint8).reshape(height, stride)
+    if rows[:, 0].any():
+        return None
+    pixels = rows[:, 1:]
+    return pixels.copy() if item == 1 else pixels.view(">u2").astype(np.uint16)
+
+
+#: threads that decode PNG frames, at most (fewer on a machine with fewer cores)
+DECODE_WORKERS = 4
+#: frames decoded ahead of the one delivered
+DECODE_AHEAD = 6
+
+
+class _Done:
+    """A value already computed, with a Future's ``result()``."""
+
+    def __init__(self, value: np.ndarray):
+        self._value = value
+
+    def result(self) -> np.ndarray:
+        return self._value
+
+
+_Pixels = Union[Future, _Done]  # noqa: UP007 - a runtime alias
+
+
+@dataclass(frozen=True)
+class _Record:
+    """A frame whose pixels may still be decoding."""
+
+    spec: StreamSpec
+    pixels: _Pixels
+    number: int
+    timestamp_ms: float
+    time_ns: int
+    domain: str
+
+    def frame(self) -> RawFrame:
+        pixels = self.pixels.result()
+        return RawFrame(self.spec, pixels, self.number, self.timestamp_ms, self.time_ns, self.domain)
+
+
+@functools.cache
+def _typestore() -> Any:
+    """Rosbags' ROS2 typestore, built once (building one takes about 0.1 s)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_HUMBLE)
+
+
 class Rosbag2Recording(Recording):
     """An open rosbag2 .db3 recording."""
 
     def __init__(self, path: Path):
-        from rosbags.typesys import Stores, get_typestore
-
         self.path = path
         self._db: sqlite3.Connection | None = None
-        self._ts = get_typestore(Stores.ROS2_HUMBLE)
+        self._ts = _typestore()
         size = path.stat().st_size
         if size == 0:
             raise self.error("the file is empty (no SQLite database)")
@@ -146,6 +242,17 @@ class Rosbag2Recording(Recording):
             if typ not in ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"):
                 raise self.error(f"{name}: frames of type {typ} are not supported")
             self._frame_topics[topic_id] = streams[prefix]
+        counts = dict(self._sql("SELECT topic_id, COUNT(*) FROM messages GROUP BY topic_id").fetchall())
+        frames_of: dict[str, int] = {}
+        for topic_id, spec in self._frame_topics.items():
+            frames_of[spec.name] = frames_of.get(spec.name, 0) + int(counts.get(topic_id, 0))
+        for _topic_id, (name, _typ) in sorted(self._topics.items()):
+            m = STREAM_TOPIC.match(name)
+            if m and m.group(5) == "info" and frames_of.get(f"{m.group(3)}_{m.group(4)}", 0) == 0:
+                raise self.error(
+                    f"stream {m.group(3)}_{m.group(4)} is recorded ({name}) but has no frames "
+                    "(the recording stopped before its first frame?)"
+                )
         if not streams:
             raise self.error("no depth or colour frames in the recording")
         for topic_id, (name, _typ) in self._topics.items():
@@ -233,7 +340,9 @@ class Rosbag2Recording(Recording):
             if not fmt.lower().startswith(("16uc1", "mono16")):
                 raise self.error(f"{where}: compressedDepth {fmt!r} is not supported (need 16UC1)")
             payload = payload[COMPRESSED_DEPTH_HEADER:]
-        image = cv2.imdecode(payload, cv2.IMREAD_UNCHANGED) if payload.size else None
+        image = unfiltered_gray_png(payload) if spec.format in ("z16", "y8") else None
+        if image is None:
+            image = cv2.imdecode(payload, cv2.IMREAD_UNCHANGED) if payload.size else None
         if image is None:
             raise self.error(f"{where}: cannot decode the {fmt!r} image (corrupt)")
         if image.ndim == 3:  # OpenCV decodes to BGR(A)
@@ -247,17 +356,22 @@ class Rosbag2Recording(Recording):
                 image = cv2.cvtColor(image, code)
         return check_image(self.path, spec, np.ascontiguousarray(image), where)
 
-    def frames(self) -> Iterator[RawFrame]:
-        """Decoded frames in recording order, each with its metadata's number and timestamp."""
+    def _decoder(self, spec: StreamSpec, msgtype: str, data: bytes, where: str) -> Callable[[], np.ndarray]:
+        """A call that decodes one frame message (run on a worker thread for PNG frames)."""
+        msg = self._deserialize(data, msgtype, where)
+        return lambda: self._decode(spec, msgtype, msg, where)
+
+    def _records(self, pool: ThreadPoolExecutor | None) -> Iterator[_Record]:
+        """Frames in recording order with their metadata, their pixels still being decoded."""
         ids = sorted(set(self._frame_topics) | set(self._metadata_topics))
         marks = ",".join("?" * len(ids))
-        pending: dict[str, tuple[np.ndarray, int]] = {}
+        pending: dict[str, tuple[_Pixels, int]] = {}
         counters: dict[str, int] = {}
 
-        def fallback(spec: StreamSpec) -> RawFrame:
-            data, t = pending.pop(spec.name)
+        def fallback(spec: StreamSpec) -> _Record:
+            pixels, t = pending.pop(spec.name)
             counters[spec.name] = counters.get(spec.name, 0) + 1
-            return RawFrame(spec, data, counters[spec.name], t * 1e-6, t)
+            return _Record(spec, pixels, counters[spec.name], t * 1e-6, t, "Hardware Clock")
 
         try:
             cursor = self._sql(
@@ -273,23 +387,25 @@ class Rosbag2Recording(Recording):
                     spec = self._frame_topics[topic_id]
                     if spec.name in pending:
                         yield fallback(spec)
-                    msg = self._deserialize(data, msgtype, where)
-                    pending[spec.name] = (self._decode(spec, msgtype, msg, where), t)
+                    decode = self._decoder(spec, msgtype, data, where)
+                    compressed = msgtype == "sensor_msgs/msg/CompressedImage"
+                    pixels = pool.submit(decode) if pool is not None and compressed else _Done(decode())
+                    pending[spec.name] = (pixels, t)
                     continue
                 spec = self._metadata_topics[topic_id]
                 if spec.name not in pending:
                     continue
                 meta = parse_key_values(str(self._deserialize(data, msgtype, where).data))
-                frame_data, t_frame = pending.pop(spec.name)
+                pixels, t_frame = pending.pop(spec.name)
                 try:
                     number = int(meta["Frame number"])
                     timestamp_ms = float(meta["timestamp"])
                 except (KeyError, ValueError) as error:
                     raise self.error(f"{where}: metadata without a frame number or timestamp") from error
                 counters[spec.name] = number
-                yield RawFrame(
+                yield _Record(
                     spec,
-                    frame_data,
+                    pixels,
                     number,
                     timestamp_ms,
                     t_frame,
@@ -300,6 +416,26 @@ class Rosbag2Recording(Recording):
         for spec in self.streams:
             if spec.name in pending:
                 yield fallback(spec)
+
+    def frames(self) -> Iterator[RawFrame]:
+        """Decoded frames in recording order, each with its metadata's number and timestamp.
+
+        PNG frames are decoded on worker threads (OpenCV releases the GIL), up to
+        :data:`DECODE_AHEAD` frames ahead of the one delivered; order is kept.
+        """
+        workers = min(DECODE_WORKERS, os.cpu_count() or 1)
+        pool = ThreadPoolExecutor(workers, thread_name_prefix="rsbag-png") if workers > 1 else None
+        window: collections.deque[_Record] = collections.deque()
+        try:
+            for record in self._records(pool):
+                window.append(record)
+                if len(window) > DECODE_AHEAD:
+                    yield window.popleft().frame()
+            while window:
+                yield window.popleft().frame()
+        finally:
+            if pool is not None:
+                pool.shutdown(wait=False, cancel_futures=True)
 
     def close(self) -> None:
         """Close the database."""

@@ -35,6 +35,7 @@ Lower-case class names are pyrealsense2's, kept so that code ports by import.
 from __future__ import annotations
 
 import datetime
+import stat
 import time
 from collections.abc import Iterator
 from enum import Enum
@@ -102,18 +103,41 @@ _STREAM_OF_KIND = {StreamKind.DEPTH: stream.depth, StreamKind.COLOR: stream.colo
 _DEFAULT_TIMEOUT_MS = 5000
 
 
+def _file_kind(mode: int) -> str:
+    """What a non-regular file is, in words."""
+    for test, name in (
+        (stat.S_ISFIFO, "FIFO"),
+        (stat.S_ISDIR, "directory"),
+        (stat.S_ISCHR, "character device"),
+        (stat.S_ISBLK, "block device"),
+        (stat.S_ISSOCK, "socket"),
+    ):
+        if test(mode):
+            return name
+    return "special file"
+
+
 def open_recording(path: str | Path) -> Recording:
     """Open a RealSense recording, picking the reader by the file's first bytes.
 
-    Raises :class:`RecordingError` (a CameraError) naming the file and
-    the problem: missing, empty, not a recording, truncated or corrupt.
+    Raises :class:`RecordingError` (a CameraError and a RuntimeError) naming the file
+    and the problem: missing, not a regular file (a FIFO would block), empty, not a
+    recording, truncated or corrupt, or a recorded stream without frames.
     """
     p = Path(path)
     try:
-        with open(p, "rb") as fh:
-            head = fh.read(16)
+        mode = p.stat().st_mode
     except FileNotFoundError as error:
         raise RecordingError(p, "no such file") from error
+    except OSError as error:
+        raise RecordingError(p, f"cannot read ({error.strerror})") from error
+    if not stat.S_ISREG(mode):
+        # opening a FIFO blocks until a writer appears: refuse before open()
+        kind = _file_kind(mode)
+        raise RecordingError(p, f"not a regular file (a {kind}): a recording is a .bag or .db3 file")
+    try:
+        with open(p, "rb") as fh:
+            head = fh.read(16)
     except OSError as error:
         raise RecordingError(p, f"cannot read ({error.strerror})") from error
     if not head:
