@@ -187,10 +187,14 @@ class Recording(abc.ABC):
     depth_units_m: float | None
     #: time of the last message since the start [ns]
     duration_ns: int
+    #: the device's camera info as recorded (``{"Name": "Intel RealSense D435I", ...}``)
+    device_info: dict[str, str] = {}  # noqa: RUF012 - replaced per instance by the readers
+    #: each sensor's camera info by sensor index (``{0: {"Name": "Stereo Module"}, ...}``)
+    sensor_info: dict[int, dict[str, str]] = {}  # noqa: RUF012 - as above
 
     @abc.abstractmethod
-    def frames(self) -> Iterator[RawFrame]:
-        """Decoded video frames of every stream, from the start, in recording order."""
+    def frames(self, start_ns: int = 0) -> Iterator[RawFrame]:
+        """Decoded video frames of every stream in recording order, from ``start_ns`` after the start [ns]."""
 
     def joint_states(self, topic: str) -> list[tuple[int, tuple[float, ...]]]:
         """``(time_ns since the start, joint positions [rad])`` recorded on ``topic`` (none by default)."""
@@ -273,5 +277,7 @@ def f32(value: float) -> float:
 
 #: stream topics: /device_<d>/sensor_<s>/<Kind>_<i>/...
 STREAM_TOPIC = re.compile(r"^/device_(\d+)/sensor_(\d+)/(Depth|Color)_(\d+)/(.+)$")
+#: info topics: /device_<d>/info and /device_<d>/sensor_<s>/info
+INFO_TOPIC = re.compile(r"^/device_(\d+)(?:/sensor_(\d+))?/info$")
 #: option topics: /device_<d>/sensor_<s>/option/<Name>/value
 OPTION_TOPIC = re.compile(r"^/device_(\d+)/sensor_(\d+)/option/([^/]+)/value$")

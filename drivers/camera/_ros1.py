@@ -28,6 +28,7 @@ import lz4.block
 import lz4.frame
 
 from drivers.camera._recording import (
+    INFO_TOPIC,
     OPTION_TOPIC,
     ROS_ENCODINGS,
     STREAM_TOPIC,
@@ -226,6 +227,20 @@ class Ros1Recording(Recording):
                     break
         return out
 
+    def _read_info(self, connections: list[Any]) -> None:
+        """Device and sensor camera info: one diagnostic_msgs/KeyValue message per key."""
+        self.device_info, self.sensor_info = {}, {}
+        if not connections:
+            return
+        for conn, _t, raw in self._reader.messages(connections=connections):
+            m = INFO_TOPIC.match(conn.topic)
+            if m is None or conn.msgtype != "diagnostic_msgs/msg/KeyValue":
+                continue
+            msg = self._ts.deserialize_ros1(raw, conn.msgtype)
+            sensor = m.group(2)
+            target = self.device_info if sensor is None else self.sensor_info.setdefault(int(sensor), {})
+            target[str(msg.key)] = str(msg.value)
+
     def _read_static(self) -> None:
         conns = list(self._reader.connections)
         if not conns or self._reader.message_count == 0:
@@ -311,6 +326,7 @@ class Ros1Recording(Recording):
             raise self.error("no depth or colour frames in the recording")
         self.streams = tuple(streams)
 
+        self._read_info([c for c in conns if INFO_TOPIC.match(c.topic)])
         self.depth_units_m = None
         depth_sensors = {s.sensor for s in streams if s.kind is StreamKind.DEPTH}
         for topic, msg in first.items():
@@ -328,7 +344,7 @@ class Ros1Recording(Recording):
             return lz4_frame_decompress(data)
         return chunk.decompressor(data)
 
-    def frames(self) -> Iterator[RawFrame]:
+    def frames(self, start_ns: int = 0) -> Iterator[RawFrame]:
         """Decoded frames in recording order (rosbags' order: by time, then connection).
 
         Reads the chunks itself (rosbags' index says where each message is): LZ4
@@ -340,6 +356,8 @@ class Ros1Recording(Recording):
         chunk_pos, chunk = -1, b""
         try:
             for entry in heapq.merge(*indexes):
+                if int(entry.time) - self._start_ns < start_ns:
+                    continue
                 if entry.chunk_pos != chunk_pos:
                     chunk, chunk_pos = self._chunk(entry.chunk_pos), entry.chunk_pos
                 conn_id, raw = message_at(chunk, entry.offset)

@@ -32,6 +32,7 @@ import deflate
 import numpy as np
 
 from drivers.camera._recording import (
+    INFO_TOPIC,
     OPTION_TOPIC,
     ROS_ENCODINGS,
     STREAM_TOPIC,
@@ -261,6 +262,17 @@ class Rosbag2Recording(Recording):
                     self._metadata_topics[topic_id] = spec
         self.streams = tuple(streams.values())
 
+        self.device_info, self.sensor_info = {}, {}
+        for topic_id, (name, typ) in sorted(self._topics.items()):
+            m = INFO_TOPIC.match(name)
+            if m is None or typ != "std_msgs/msg/String":
+                continue
+            query = "SELECT data FROM messages WHERE topic_id=? ORDER BY timestamp, id"
+            found = self._sql(query, (topic_id,))
+            sensor = m.group(2)
+            target = self.device_info if sensor is None else self.sensor_info.setdefault(int(sensor), {})
+            for (data,) in found.fetchall():
+                target.update(parse_key_values(str(self._deserialize(data, typ, name).data)))
         self.depth_units_m = None
         depth_sensors = {s.sensor for s in self.streams if s.kind is StreamKind.DEPTH}
         for topic_id, (name, typ) in self._topics.items():
@@ -361,7 +373,7 @@ class Rosbag2Recording(Recording):
         msg = self._deserialize(data, msgtype, where)
         return lambda: self._decode(spec, msgtype, msg, where)
 
-    def _records(self, pool: ThreadPoolExecutor | None) -> Iterator[_Record]:
+    def _records(self, pool: ThreadPoolExecutor | None, start_ns: int) -> Iterator[_Record]:
         """Frames in recording order with their metadata, their pixels still being decoded."""
         ids = sorted(set(self._frame_topics) | set(self._metadata_topics))
         marks = ",".join("?" * len(ids))
@@ -376,8 +388,8 @@ class Rosbag2Recording(Recording):
         try:
             cursor = self._sql(
                 f"SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({marks}) "
-                "ORDER BY timestamp, id",
-                ids,
+                "AND timestamp >= ? ORDER BY timestamp, id",
+                [*ids, self._start_ns + start_ns],
             )
             for topic_id, stamp, data in cursor:
                 name, msgtype = self._topics[topic_id]
@@ -417,7 +429,7 @@ class Rosbag2Recording(Recording):
             if spec.name in pending:
                 yield fallback(spec)
 
-    def frames(self) -> Iterator[RawFrame]:
+    def frames(self, start_ns: int = 0) -> Iterator[RawFrame]:
         """Decoded frames in recording order, each with its metadata's number and timestamp.
 
         PNG frames are decoded on worker threads (OpenCV releases the GIL), up to
@@ -427,7 +439,7 @@ class Rosbag2Recording(Recording):
         pool = ThreadPoolExecutor(workers, thread_name_prefix="rsbag-png") if workers > 1 else None
         window: collections.deque[_Record] = collections.deque()
         try:
-            for record in self._records(pool):
+            for record in self._records(pool, start_ns):
                 window.append(record)
                 if len(window) > DECODE_AHEAD:
                     yield window.popleft().frame()
