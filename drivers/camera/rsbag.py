@@ -917,7 +917,11 @@ class playback(_Surface):  # noqa: N801
         return self._pipe._position_ns
 
     def seek(self, time: datetime.timedelta) -> None:
-        """Continue playback at ``time`` after the start: the next frames are the first at or after it."""
+        """Continue playback at ``time`` after the start: the next frames are the first at or after it.
+
+        As librealsense does, a paused playback first delivers each stream's last frame
+        at or before ``time`` (the picture at that time); past the end, nothing follows.
+        """
         self._pipe._seek(time)
 
     def current_status(self) -> playback_status:
@@ -1151,9 +1155,22 @@ class pipeline(_Surface):  # noqa: N801
     def _seek(self, at: datetime.timedelta) -> None:
         rec = self._recording_or_raise()
         t_ns = round(at.total_seconds() * 1e9)
-        if t_ns < 0 or t_ns > rec.duration_ns:
-            raise RuntimeError(f"seek to {at} is outside the recording (0 to {_duration(rec)})")
-        self._rewind(t_ns)
+        if t_ns < 0:
+            raise RuntimeError(f"seek to {at}: before the start of the recording")
+        last: dict[str, video_frame] = {}
+        if self._paused_at is not None:
+            # librealsense shows a paused playback's picture at T: each stream's last frame at or before T
+            for raw in rec.frames():
+                if raw.time_ns > t_ns:
+                    break
+                profile = self._profiles.get(raw.stream.name)
+                if profile is not None:
+                    last[raw.stream.name] = video_frame(raw, profile, rec.depth_units_m)
+        self._rewind(min(t_ns, rec.duration_ns + 1))  # past the end: no more frames, as pyrealsense2
+        self._position_ns = min(t_ns, rec.duration_ns)
+        if last:
+            self._pending = last
+            self._flush_pending()
 
     def _status(self) -> playback_status:
         if self._recording is None or not self._started or self._ended:
@@ -1274,7 +1291,3 @@ class pipeline(_Surface):  # noqa: N801
         self._started = False
         self._held = None
 
-
-def _duration(rec: Recording) -> datetime.timedelta:
-    """A recording's length as a timedelta."""
-    return datetime.timedelta(microseconds=rec.duration_ns / 1e3)
