@@ -1,0 +1,68 @@
+"""librealsense's Python examples that read a recording, run with rsbag by changing only the import.
+
+``read_bag_example.py`` and ``align-depth2color.py``, restated in
+``tests/fixtures/librealsense_examples.py`` (display lines taken out, one printed line
+per frame instead), are run on the same .bag with pyrealsense2 2.57 (its x86 ``rs.align``
+path, which rsbag follows pixel for pixel) and with rsbag; they must print the same.
+"""
+
+from __future__ import annotations
+
+import subprocess
+
+import pytest
+from fixtures.librealsense_examples import EXAMPLES
+from fixtures.realsense_envs import FIXTURES, interpreter, make_recording
+
+from drivers.camera import rsbag
+
+FRAMES = 4
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory):
+    """A D435i-like recording: 640x480 Z16 and BGR8 with extrinsics and device info."""
+    path = tmp_path_factory.mktemp("examples") / "d435i.bag"
+    make_recording(
+        "2.57", path, "--frames", str(FRAMES), "--width", "640", "--height", "480",
+        "--color-format", "bgr8", "--device-info", "--baseline-m", "0.015",
+    )  # fmt: skip
+    return path
+
+
+def with_pyrealsense2(example, path, frames):
+    result = subprocess.run(
+        [str(interpreter("2.57")), str(FIXTURES / "librealsense_examples.py"), example, str(path), str(frames)],
+        capture_output=True, text=True, timeout=120, cwd=FIXTURES, check=False,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-2000:]
+    return result.stdout.strip().splitlines()
+
+
+def test_read_bag_example(bag):
+    """Depth only, colorized, twice round the file (the example's default: repeat playback)."""
+    theirs = with_pyrealsense2("read_bag", bag, 2 * FRAMES)
+    ours = EXAMPLES["read_bag"](rsbag, str(bag), 2 * FRAMES)
+    assert len(ours) == 2 * FRAMES
+    assert ours == theirs
+
+
+def test_align_depth2color_example(bag):
+    """Depth aligned to colour, far background greyed.
+
+    pyrealsense2's syncer may drop the first set or pair a depth frame with another
+    number's colour frame; every (depth, colour) pair that both print must print the same.
+    """
+    theirs = with_pyrealsense2("align", bag, FRAMES + 2)
+    ours = EXAMPLES["align"](rsbag, str(bag), FRAMES + 2)
+    assert ours[:2] == theirs[:2] == ["product line D400", "Depth Scale is: 9.999999747378752e-05"]
+
+    def by_pair(lines):
+        return {tuple(line.split()[1:4:2]): line for line in lines[2:]}
+
+    mine, want = by_pair(ours), by_pair(theirs)
+    assert all(d == c for d, c in mine)  # rsbag pairs frames of one number
+    common = set(mine) & set(want)
+    assert len(common) >= FRAMES - 1
+    for pair in common:
+        assert mine[pair] == want[pair]
