@@ -31,8 +31,9 @@ def bag(tmp_path_factory):
 
 
 def with_pyrealsense2(example, path, frames):
+    script = FIXTURES / "librealsense_examples.py"
     result = subprocess.run(
-        [str(interpreter("2.57")), str(FIXTURES / "librealsense_examples.py"), example, str(path), str(frames)],
+        [str(interpreter("2.57")), str(script), example, str(path), str(frames)],
         capture_output=True, text=True, timeout=120, cwd=FIXTURES, check=False,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-2000:]
