@@ -168,6 +168,35 @@ def test_pointcloud_vertices_and_texture_as_pyrealsense2(recorded):
     assert occluded > raw_zero  # the occlusion scan zeroed points here: it was exercised
 
 
+@pytest.mark.parametrize("colour", ["brown_conrady", "pinhole"])
+def test_pointcloud_texture_for_other_colour_models_as_pyrealsense2(tmp_path, colour):
+    """Texture coordinates when the colour stream is Brown-Conrady or undistorted (SSE's other branches)."""
+    path = tmp_path / "rec.bag"
+    model = ["--pinhole-color"] if colour == "pinhole" else ["--color-model", colour]
+    size = ["--width", "160", "--height", "120"]
+    make_recording("2.57", path, "--frames", "3", *size, "--baseline-m", "0.015", *model)
+    theirs = surface("2.57", path)
+    pipe, profile = start(path)
+    want = "none" if colour == "pinhole" else colour
+    assert profile.get_stream(rs.stream.color).as_video_stream_profile().intrinsics.model is getattr(
+        rs.distortion, want
+    )
+    pc = rs.pointcloud()
+    ours = {}
+    for fs in framesets(pipe):
+        pc.map_to(fs.get_color_frame())
+        cloud = pc.calculate(fs.get_depth_frame())
+        ours[fs.get_depth_frame().get_frame_number()] = (
+            cloud.get_vertices(2), cloud.get_texture_coordinates(2)
+        )
+    pipe.stop()
+    assert len(theirs["cloud_frame_number"]) >= 1
+    for j, number in enumerate(theirs["cloud_frame_number"]):
+        v, t = ours[int(number)]
+        np.testing.assert_array_equal(v, theirs["cloud_vertices"][j])
+        np.testing.assert_allclose(t, theirs["cloud_texture"][j], rtol=0, atol=1e-6)
+
+
 def start_and_first_depth(path):
     pipe, _ = start(path)
     raw = np.asanyarray(pipe.wait_for_frames().get_depth_frame().get_data()).copy()
@@ -387,10 +416,25 @@ def vscbf_replay(path, timeout_s=60):
 
 
 def test_replay_refuses_a_fifo_at_once(tmp_path):
+    import threading
+
     fifo = tmp_path / "rec.bag"
     os.mkfifo(fifo)
-    with pytest.raises(rs.RecordingError, match=r"not a regular file \(a FIFO\)"):
-        rs.open_recording(fifo)
+
+    def unblock():  # should open() block on the FIFO, a writer that closes at once ends it: no hang
+        if not refused.wait(5.0):
+            with open(fifo, "wb"):
+                pass
+
+    refused = threading.Event()
+    writer = threading.Thread(target=unblock, daemon=True)
+    writer.start()
+    try:
+        with pytest.raises(rs.RecordingError, match=r"not a regular file \(a FIFO\)"):
+            rs.open_recording(fifo)
+    finally:
+        refused.set()
+        writer.join(10)
     with pytest.raises(CameraError, match="not a regular file"):
         rs.open_recording(tmp_path)  # a directory
     result = vscbf_replay(fifo)  # would block in open() until killed, before
