@@ -289,3 +289,25 @@ def test_align_matches_librealsense(tmp_path, version, suffix, tol_units):
         assert np.mean((a > 0) == (b > 0)) >= (1.0 if tol_units == 0 else 0.97)
         both = (a > 0) & (b > 0)
         assert np.mean(np.abs(a[both] - b[both]) <= tol_units) >= (1.0 if tol_units == 0 else 0.97)
+
+
+@pytest.mark.parametrize("codec", [".png", ".jpg"])
+def test_compressed_colour_decodes_in_the_files_channel_order(codec):
+    """PNG (imagecodecs) and other codecs (OpenCV) give RGB as the file holds it; damage gives None."""
+    import cv2
+
+    from drivers.camera._rosbag2 import decode_image
+
+    rgb = np.zeros((24, 32, 3), np.uint8)
+    rgb[..., 0], rgb[:, :16, 1], rgb[12:, :, 2] = 200, 120, 60  # flat areas: JPEG keeps them close
+    ok, encoded = cv2.imencode(codec, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))  # OpenCV encodes from BGR
+    assert ok
+    decoded = decode_image(encoded)
+    assert decoded is not None and decoded.shape == rgb.shape
+    if codec == ".png":
+        np.testing.assert_array_equal(decoded, rgb)
+    else:
+        assert np.abs(decoded.astype(int) - rgb).mean() < 3  # lossy, but no channel swapped
+    if codec == ".png":
+        assert decode_image(encoded[: len(encoded) // 2]) is None  # cut short
+    assert decode_image(np.zeros(0, np.uint8)) is None

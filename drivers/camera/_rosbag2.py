@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any, Union
 
 import deflate
+import imagecodecs
 import numpy as np
 
 from drivers.camera._recording import (
@@ -113,6 +114,39 @@ def unfiltered_gray_png(payload: np.ndarray) -> np.ndarray | None:
         return None
     pixels = rows[:, 1:]
     return pixels.copy() if item == 1 else pixels.view(">u2").astype(np.uint16)
+
+
+def decode_image(payload: np.ndarray) -> np.ndarray | None:
+    """A compressed image's pixels, colour channels in the file's order (RGB, RGBA); None if corrupt.
+
+    PNG (what librealsense writes) by libpng through imagecodecs, which decodes
+    librealsense's colour frames about twice as fast as OpenCV and gives the file's
+    channel order; anything else (JPEG from other writers) by OpenCV, reordered from
+    its BGR.
+    """
+    if not payload.size:
+        return None
+    if payload[:8].tobytes() == _PNG_SIGNATURE:
+        try:
+            image: np.ndarray = imagecodecs.png_decode(payload)  # type: ignore[arg-type]  # any buffer
+        except imagecodecs.PngError:
+            return None
+        return image
+    import cv2
+
+    decoded = cv2.imdecode(payload, cv2.IMREAD_UNCHANGED)
+    if decoded is not None and decoded.ndim == 3 and decoded.shape[2] in (3, 4):
+        decoded = decoded[..., [2, 1, 0, 3][: decoded.shape[2]]]
+    return decoded
+
+
+#: (stream format, channels decoded) -> the decoded channels (file order, RGB[A]) that make it
+_CHANNELS_FROM_FILE: dict[tuple[str, int], list[int]] = {
+    ("bgr8", 3): [2, 1, 0],
+    ("rgb8", 4): [0, 1, 2],
+    ("bgr8", 4): [2, 1, 0],
+    ("bgra8", 4): [2, 1, 0, 3],
+}
 
 
 #: threads that decode PNG frames, at most (fewer on a machine with fewer cores)
@@ -344,8 +378,6 @@ class Rosbag2Recording(Recording):
             if (int(msg.width), int(msg.height)) != (spec.intrinsics.width, spec.intrinsics.height):
                 raise self.error(f"{where}: image is {msg.width}x{msg.height}, the stream says otherwise")
             return unpack_rows(self.path, spec, msg.data, int(msg.step), bool(msg.is_bigendian), where)
-        import cv2
-
         fmt = str(msg.format)
         payload = np.asarray(msg.data, dtype=np.uint8)
         if "compressedDepth" in fmt:
@@ -354,18 +386,13 @@ class Rosbag2Recording(Recording):
             payload = payload[COMPRESSED_DEPTH_HEADER:]
         image = unfiltered_gray_png(payload) if spec.format in ("z16", "y8") else None
         if image is None:
-            image = cv2.imdecode(payload, cv2.IMREAD_UNCHANGED) if payload.size else None
+            image = decode_image(payload)
         if image is None:
             raise self.error(f"{where}: cannot decode the {fmt!r} image (corrupt)")
-        if image.ndim == 3:  # OpenCV decodes to BGR(A)
-            code = {
-                ("rgb8", 3): cv2.COLOR_BGR2RGB,
-                ("rgba8", 4): cv2.COLOR_BGRA2RGBA,
-                ("rgb8", 4): cv2.COLOR_BGRA2RGB,
-                ("bgr8", 4): cv2.COLOR_BGRA2BGR,
-            }.get((spec.format, image.shape[2]))
-            if code is not None:
-                image = cv2.cvtColor(image, code)
+        if image.ndim == 3:  # channels in the file's order (RGB, RGBA): the stream's order
+            order = _CHANNELS_FROM_FILE.get((spec.format, image.shape[2]))
+            if order is not None:
+                image = image[..., order]
         return check_image(self.path, spec, np.ascontiguousarray(image), where)
 
     def _decoder(self, spec: StreamSpec, msgtype: str, data: bytes, where: str) -> Callable[[], np.ndarray]:
@@ -432,7 +459,7 @@ class Rosbag2Recording(Recording):
     def frames(self, start_ns: int = 0) -> Iterator[RawFrame]:
         """Decoded frames in recording order, each with its metadata's number and timestamp.
 
-        PNG frames are decoded on worker threads (OpenCV releases the GIL), up to
+        PNG frames are decoded on worker threads (the decoders release the GIL), up to
         :data:`DECODE_AHEAD` frames ahead of the one delivered; order is kept.
         """
         workers = min(DECODE_WORKERS, os.cpu_count() or 1)
