@@ -311,3 +311,53 @@ def test_compressed_colour_decodes_in_the_files_channel_order(codec):
     if codec == ".png":
         assert decode_image(encoded[: len(encoded) // 2]) is None  # cut short
     assert decode_image(np.zeros(0, np.uint8)) is None
+
+
+def _png(pixels, colour, depth, filters):
+    """A PNG file of ``pixels`` with the given row filter types (0 None, 1 Sub, 2 Up), written by hand."""
+    import struct
+    import zlib
+
+    h, w = pixels.shape[:2]
+    data = pixels.astype(">u2" if depth == 16 else np.uint8).reshape(h, -1).view(np.uint8)
+    bpp = data.shape[1] // w
+    rows = []
+    for y, kind in enumerate(filters):
+        line = data[y].astype(np.int64)
+        if kind == 1:
+            line = line - np.concatenate([np.zeros(bpp, np.int64), line[:-bpp]])
+        elif kind == 2:
+            line = line - (data[y - 1].astype(np.int64) if y else 0)
+        rows.append(bytes([kind]) + (line % 256).astype(np.uint8).tobytes())
+
+    def chunk(kind, body):
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    header = struct.pack(">IIBBBBB", w, h, depth, colour, 0, 0, 0)
+    body = chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"".join(rows), 1)) + chunk(b"IEND", b"")
+    return np.frombuffer(b"\x89PNG\r\n\x1a\n" + body, np.uint8)
+
+
+@pytest.mark.parametrize(("colour", "channels"), [(0, 1), (2, 3), (4, 2), (6, 4)])
+@pytest.mark.parametrize("depth", [8, 16])
+@pytest.mark.parametrize("filters", ["none", "sub", "mixed"])
+def test_simple_png_decodes_as_libpng(colour, channels, depth, filters):
+    """rsbag's own PNG path (filter None or Sub on every row) gives libpng's pixels; others go to libpng."""
+    import imagecodecs
+
+    from drivers.camera._rosbag2 import decode_image, simple_png
+
+    rng = np.random.default_rng(colour * 100 + depth)
+    shape = (9, 13) if channels == 1 else (9, 13, channels)
+    pixels = rng.integers(0, 2**depth, shape, dtype=np.uint16 if depth == 16 else np.uint8)
+    kinds = {"none": [0] * 9, "sub": [1] * 9, "mixed": [1, 2] * 4 + [0]}[filters]
+    png = _png(pixels, colour, depth, kinds)
+    want = imagecodecs.png_decode(png)
+    np.testing.assert_array_equal(want, pixels)  # the hand-written file is a valid PNG
+    ours = simple_png(png)
+    if filters == "mixed":
+        assert ours is None
+    else:
+        assert ours is not None and ours.dtype == want.dtype
+        np.testing.assert_array_equal(ours, want)
+    np.testing.assert_array_equal(decode_image(png), want)

@@ -17,16 +17,12 @@ bgr8"``) and ``.../image/data/compressedDepth`` (``"16UC1; compressedDepth png"`
 
 from __future__ import annotations
 
-import collections
 import functools
-import os
 import re
 import sqlite3
-from collections.abc import Callable, Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Union
+from typing import Any
 
 import deflate
 import imagecodecs
@@ -70,13 +66,21 @@ def _database_size(header: bytes) -> int | None:
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def unfiltered_gray_png(payload: np.ndarray) -> np.ndarray | None:
-    """A greyscale PNG whose rows are all unfiltered, decoded; None for any other PNG.
+#: PNG colour types this module decodes itself: channels per pixel (grey, RGB, grey+alpha, RGBA)
+_PNG_CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}
 
-    librealsense writes depth as 16-bit greyscale PNG with no row filter at zlib's
-    fastest level: such a file is an inflate (libdeflate, to the known size) and a
-    byte swap away from its pixels, about six times faster than a general PNG
-    decoder. Anything else (other filters, colour, interlacing) is left to OpenCV.
+
+def simple_png(payload: np.ndarray) -> np.ndarray | None:
+    """A PNG whose rows all have filter None, or all Sub, decoded; None for any other PNG.
+
+    librealsense writes depth as 16-bit greyscale PNG without row filters and colour as
+    8-bit RGB with the Sub filter on every row, at zlib's fastest level. Such a file is
+    an inflate (libdeflate, to the known size), for Sub a running sum along each row
+    (imagecodecs' delta decoder, byte by byte per channel, modulo 256, as PNG defines
+    it) and for 16 bits a byte swap: about twice as fast as libpng for colour and six
+    times for depth. Anything else (other filters, palettes, interlacing, bit depths
+    under 8) returns None, for libpng. Pixels are (h, w) or (h, w, channels) in the
+    file's channel order.
     """
     data = payload.tobytes()
     if not data.startswith(_PNG_SIGNATURE):
@@ -99,34 +103,45 @@ def unfiltered_gray_png(payload: np.ndarray) -> np.ndarray | None:
         return None
     width, height = int.from_bytes(header[0:4], "big"), int.from_bytes(header[4:8], "big")
     depth, colour, interlace = header[8], header[9], header[12]
-    if colour != 0 or interlace != 0 or depth not in (8, 16) or not width or not height:
+    channels = _PNG_CHANNELS.get(colour)
+    if channels is None or interlace != 0 or depth not in (8, 16) or not width or not height:
         return None
     item = depth // 8
-    stride = 1 + width * item
+    pixel_bytes = channels * item
+    stride = 1 + width * pixel_bytes
     try:
         raw = deflate.zlib_decompress(b"".join(idat), stride * height)
     except deflate.DeflateError:
-        return None  # let OpenCV say what is wrong
+        return None  # let libpng say what is wrong
     if len(raw) != stride * height:
         return None
     rows = np.frombuffer(raw, np.uint8).reshape(height, stride)
-    if rows[:, 0].any():
-        return None
-    pixels = rows[:, 1:]
-    return pixels.copy() if item == 1 else pixels.view(">u2").astype(np.uint16)
+    filters = rows[:, 0]
+    if filters.any() and not (filters == 1).all():
+        return None  # Up, Average, Paeth or a mix: libpng's
+    lanes = np.ascontiguousarray(rows[:, 1:]).reshape(height, width, pixel_bytes)
+    if filters[0] == 1:  # Sub: each byte plus the same byte of the pixel on its left
+        imagecodecs.delta_decode(lanes, axis=1, out=lanes)
+    shape = (height, width) if channels == 1 else (height, width, channels)
+    if item == 1:
+        return lanes.reshape(shape)
+    return lanes.view(">u2").astype(np.uint16).reshape(shape)
 
 
 def decode_image(payload: np.ndarray) -> np.ndarray | None:
     """A compressed image's pixels, colour channels in the file's order (RGB, RGBA); None if corrupt.
 
-    PNG (what librealsense writes) by libpng through imagecodecs, which decodes
-    librealsense's colour frames about twice as fast as OpenCV and gives the file's
-    channel order; anything else (JPEG from other writers) by OpenCV, reordered from
-    its BGR.
+    PNG (what librealsense writes) by :func:`simple_png` when its rows are as
+    librealsense filters them, else by libpng through imagecodecs (which gives the
+    file's channel order, and decodes colour frames about twice as fast as OpenCV);
+    anything else (JPEG from other writers) by OpenCV, reordered from its BGR.
     """
     if not payload.size:
         return None
     if payload[:8].tobytes() == _PNG_SIGNATURE:
+        simple = simple_png(payload)
+        if simple is not None:
+            return simple
         try:
             image: np.ndarray = imagecodecs.png_decode(payload)  # type: ignore[arg-type]  # any buffer
         except imagecodecs.PngError:
@@ -147,41 +162,6 @@ _CHANNELS_FROM_FILE: dict[tuple[str, int], list[int]] = {
     ("bgr8", 4): [2, 1, 0],
     ("bgra8", 4): [2, 1, 0, 3],
 }
-
-
-#: threads that decode PNG frames, at most (fewer on a machine with fewer cores)
-DECODE_WORKERS = 4
-#: frames decoded ahead of the one delivered
-DECODE_AHEAD = 6
-
-
-class _Done:
-    """A value already computed, with a Future's ``result()``."""
-
-    def __init__(self, value: np.ndarray):
-        self._value = value
-
-    def result(self) -> np.ndarray:
-        return self._value
-
-
-_Pixels = Union[Future, _Done]  # noqa: UP007 - a runtime alias
-
-
-@dataclass(frozen=True)
-class _Record:
-    """A frame whose pixels may still be decoding."""
-
-    spec: StreamSpec
-    pixels: _Pixels
-    number: int
-    timestamp_ms: float
-    time_ns: int
-    domain: str
-
-    def frame(self) -> RawFrame:
-        pixels = self.pixels.result()
-        return RawFrame(self.spec, pixels, self.number, self.timestamp_ms, self.time_ns, self.domain)
 
 
 @functools.cache
@@ -384,9 +364,7 @@ class Rosbag2Recording(Recording):
             if not fmt.lower().startswith(("16uc1", "mono16")):
                 raise self.error(f"{where}: compressedDepth {fmt!r} is not supported (need 16UC1)")
             payload = payload[COMPRESSED_DEPTH_HEADER:]
-        image = unfiltered_gray_png(payload) if spec.format in ("z16", "y8") else None
-        if image is None:
-            image = decode_image(payload)
+        image = decode_image(payload)
         if image is None:
             raise self.error(f"{where}: cannot decode the {fmt!r} image (corrupt)")
         if image.ndim == 3:  # channels in the file's order (RGB, RGBA): the stream's order
@@ -395,22 +373,22 @@ class Rosbag2Recording(Recording):
                 image = image[..., order]
         return check_image(self.path, spec, np.ascontiguousarray(image), where)
 
-    def _decoder(self, spec: StreamSpec, msgtype: str, data: bytes, where: str) -> Callable[[], np.ndarray]:
-        """A call that decodes one frame message (run on a worker thread for PNG frames)."""
-        msg = self._deserialize(data, msgtype, where)
-        return lambda: self._decode(spec, msgtype, msg, where)
+    def frames(self, start_ns: int = 0) -> Iterator[RawFrame]:
+        """Decoded frames in recording order, each with its metadata's number and timestamp.
 
-    def _records(self, pool: ThreadPoolExecutor | None, start_ns: int) -> Iterator[_Record]:
-        """Frames in recording order with their metadata, their pixels still being decoded."""
+        Decoded one by one in this thread: on the 2-core machine this was measured on,
+        worker threads made replay slower (alternating plays of a 640x480 .db3 under
+        load: 461 framesets/s in line, 292 with one decoding thread, 310 with two).
+        """
         ids = sorted(set(self._frame_topics) | set(self._metadata_topics))
         marks = ",".join("?" * len(ids))
-        pending: dict[str, tuple[_Pixels, int]] = {}
+        pending: dict[str, tuple[np.ndarray, int]] = {}
         counters: dict[str, int] = {}
 
-        def fallback(spec: StreamSpec) -> _Record:
+        def fallback(spec: StreamSpec) -> RawFrame:
             pixels, t = pending.pop(spec.name)
             counters[spec.name] = counters.get(spec.name, 0) + 1
-            return _Record(spec, pixels, counters[spec.name], t * 1e-6, t, "Hardware Clock")
+            return RawFrame(spec, pixels, counters[spec.name], t * 1e-6, t, "Hardware Clock")
 
         try:
             cursor = self._sql(
@@ -426,10 +404,8 @@ class Rosbag2Recording(Recording):
                     spec = self._frame_topics[topic_id]
                     if spec.name in pending:
                         yield fallback(spec)
-                    decode = self._decoder(spec, msgtype, data, where)
-                    compressed = msgtype == "sensor_msgs/msg/CompressedImage"
-                    pixels = pool.submit(decode) if pool is not None and compressed else _Done(decode())
-                    pending[spec.name] = (pixels, t)
+                    msg = self._deserialize(data, msgtype, where)
+                    pending[spec.name] = (self._decode(spec, msgtype, msg, where), t)
                     continue
                 spec = self._metadata_topics[topic_id]
                 if spec.name not in pending:
@@ -442,39 +418,13 @@ class Rosbag2Recording(Recording):
                 except (KeyError, ValueError) as error:
                     raise self.error(f"{where}: metadata without a frame number or timestamp") from error
                 counters[spec.name] = number
-                yield _Record(
-                    spec,
-                    pixels,
-                    number,
-                    timestamp_ms,
-                    t_frame,
-                    meta.get("timestamp_domain", "Hardware Clock"),
-                )
+                domain = meta.get("timestamp_domain", "Hardware Clock")
+                yield RawFrame(spec, pixels, number, timestamp_ms, t_frame, domain)
         except sqlite3.Error as error:
             raise self.error(f"corrupt SQLite database while reading frames ({error})") from error
         for spec in self.streams:
             if spec.name in pending:
                 yield fallback(spec)
-
-    def frames(self, start_ns: int = 0) -> Iterator[RawFrame]:
-        """Decoded frames in recording order, each with its metadata's number and timestamp.
-
-        PNG frames are decoded on worker threads (the decoders release the GIL), up to
-        :data:`DECODE_AHEAD` frames ahead of the one delivered; order is kept.
-        """
-        workers = min(DECODE_WORKERS, os.cpu_count() or 1)
-        pool = ThreadPoolExecutor(workers, thread_name_prefix="rsbag-png") if workers > 1 else None
-        window: collections.deque[_Record] = collections.deque()
-        try:
-            for record in self._records(pool, start_ns):
-                window.append(record)
-                if len(window) > DECODE_AHEAD:
-                    yield window.popleft().frame()
-            while window:
-                yield window.popleft().frame()
-        finally:
-            if pool is not None:
-                pool.shutdown(wait=False, cancel_futures=True)
 
     def close(self) -> None:
         """Close the database."""
