@@ -82,8 +82,8 @@ def simple_png(payload: np.ndarray) -> np.ndarray | None:
     under 8) returns None, for libpng. Pixels are (h, w) or (h, w, channels) in the
     file's channel order.
     """
-    data = payload.tobytes()
-    if not data.startswith(_PNG_SIGNATURE):
+    data = np.ascontiguousarray(payload, dtype=np.uint8).data.cast("B")  # a memoryview: no copy
+    if data[:8] != _PNG_SIGNATURE:
         return None
     pos, header, idat = 8, None, []
     while pos + 8 <= len(data):
@@ -110,7 +110,7 @@ def simple_png(payload: np.ndarray) -> np.ndarray | None:
     pixel_bytes = channels * item
     stride = 1 + width * pixel_bytes
     try:
-        raw = deflate.zlib_decompress(b"".join(idat), stride * height)
+        raw = deflate.zlib_decompress(idat[0] if len(idat) == 1 else b"".join(idat), stride * height)
     except deflate.DeflateError:
         return None  # let libpng say what is wrong
     if len(raw) != stride * height:
@@ -119,12 +119,12 @@ def simple_png(payload: np.ndarray) -> np.ndarray | None:
     filters = rows[:, 0]
     if filters.any() and not (filters == 1).all():
         return None  # Up, Average, Paeth or a mix: libpng's
-    lanes = np.ascontiguousarray(rows[:, 1:]).reshape(height, width, pixel_bytes)
+    lanes = rows[:, 1:].reshape(height, width, pixel_bytes)  # a view, each pixel's bytes
     if filters[0] == 1:  # Sub: each byte plus the same byte of the pixel on its left
-        imagecodecs.delta_decode(lanes, axis=1, out=lanes)
+        lanes = imagecodecs.delta_decode(lanes, axis=1)  # a new array
     shape = (height, width) if channels == 1 else (height, width, channels)
     if item == 1:
-        return lanes.reshape(shape)
+        return np.ascontiguousarray(lanes).reshape(shape)
     return lanes.view(">u2").astype(np.uint16).reshape(shape)
 
 
