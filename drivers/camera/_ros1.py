@@ -243,7 +243,12 @@ class Ros1Recording(Recording):
 
     def _read_static(self) -> None:
         conns = list(self._reader.connections)
-        if not conns or self._reader.message_count == 0:
+        # message counts from the index rosbags read on open (its topics and message_count
+        # properties recount every chunk's, twice, which took a third of opening a 300-frame bag)
+        counts: dict[str, int] = {}
+        for c in conns:
+            counts[c.topic] = counts.get(c.topic, 0) + len(self._reader.indexes.get(c.id, ()))
+        if not conns or not any(counts.values()):
             raise self.error("the bag holds no messages (empty recording)")
         topics = {c.topic: c for c in conns}
         if "/file_version" not in topics:
@@ -314,7 +319,6 @@ class Ros1Recording(Recording):
             spec = StreamSpec(kind, index, sensor, int(info.fps), fmt, intr, extrinsics)
             streams.append(spec)
             self._image_conns[topic] = (spec, conn)
-        counts = {topic: int(info.msgcount) for topic, info in self._reader.topics.items()}
         for topic in sorted(topics):
             m = STREAM_TOPIC.match(topic)
             if m and m.group(5) == "info" and counts.get(topic[: -len("info")] + "image/data", 0) == 0:
