@@ -41,11 +41,21 @@ def with_pyrealsense2(example, path, frames):
 
 
 def test_read_bag_example(bag):
-    """Depth only, colorized, twice round the file (the example's default: repeat playback)."""
+    """Depth only, colorized, twice round the file (the example's default: repeat playback).
+
+    The example plays in real time, where pyrealsense2 drops a frame when the reader
+    falls behind (seen under load, going round the file): each frame pyrealsense2
+    prints must print the same with rsbag, and rsbag prints every frame, in turn.
+    """
     theirs = with_pyrealsense2("read_bag", bag, 2 * FRAMES)
     ours = EXAMPLES["read_bag"](rsbag, str(bag), 2 * FRAMES)
-    assert len(ours) == 2 * FRAMES
-    assert ours == theirs
+    numbers = [int(line.split()[1]) for line in ours]
+    assert numbers == [100 + i % FRAMES for i in range(2 * FRAMES)]  # make_recordings numbers from 100
+    mine = dict(zip(numbers, ours, strict=True))
+    assert len(mine) == FRAMES and len(set(ours)) == FRAMES  # the same line each time round
+    for line in theirs:
+        assert line == mine[int(line.split()[1])]
+    assert len(set(theirs)) >= FRAMES - 1
 
 
 def test_align_depth2color_example(bag):
