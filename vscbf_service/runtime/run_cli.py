@@ -15,6 +15,7 @@ during ``--once``). A short summary is printed to stdout at the end.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
 import json
 import logging
@@ -47,6 +48,39 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                    help="exit when the task is over: status 0 only if it completed with every h_i >= 0")
     p.add_argument("--run-dir", default=None, help="directory of this run (default: service.run_dir/<time>)")
     p.set_defaults(func=_cmd_run)
+    s = subparsers.add_parser(
+        "start", help="end the hold of a service on this machine (an operator's start)",
+        description="Send the running service (found by service.run_dir/vscbf.pid) an operator's "
+                    "start: a service held after an abnormal exit, or by service.start_held, "
+                    "begins its task. Needs the right to signal it (the vscbf user or root).",
+    )
+    s.add_argument("--config", default=None,
+                   help=f"the service's configuration file (default: config/{DEFAULT_CONFIG})")
+    s.set_defaults(func=_cmd_start)
+
+
+def _cmd_start(args: argparse.Namespace) -> int:
+    import signal
+
+    path = Path(args.config) if args.config else config_dir() / DEFAULT_CONFIG
+    try:
+        cfg = load_config(path)
+    except ConfigError as error:
+        print(f"vscbf start: bad configuration: {error}", file=sys.stderr)
+        return 2
+    pid_file = Path(cfg.service.run_dir) / PID_FILE
+    try:
+        pid = int(pid_file.read_text().strip())
+        # A stale file may name a process that is not the service (SIGUSR1 would kill it).
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        if not any(b"vscbf" in part for part in cmdline) or b"run" not in cmdline:
+            raise ValueError(f"process {pid} is not a running vscbf service")
+        os.kill(pid, signal.SIGUSR1)
+    except (OSError, ValueError) as error:
+        print(f"vscbf start: no running service found through {pid_file}: {error}", file=sys.stderr)
+        return 1
+    print(f"vscbf start: start sent to the service (pid {pid})")
+    return 0
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -64,6 +98,60 @@ def _cmd_run(args: argparse.Namespace) -> int:
     sys.stderr.flush()
     logging.shutdown()
     os._exit(status)
+
+
+PID_FILE = "vscbf.pid"
+
+
+def previous_run_abnormal(run_root: Path, current: Path | None = None) -> str | None:
+    """Why the newest earlier run under ``run_root`` did not end cleanly, or None.
+
+    Clean: its ``events.jsonl`` ends with an ``exit`` event whose ``clean`` is true (status
+    0). A run killed (SIGKILL, the watchdog's SIGABRT), crashed, lost its robot or failed
+    to start has none, or an unclean one: the next service comes up held.
+    """
+    try:
+        runs = [p for p in run_root.iterdir() if (p / "events.jsonl").is_file()
+                and (current is None or p.resolve() != current.resolve())]
+    except OSError:
+        return None
+    if not runs:
+        return None
+    last = max(runs, key=lambda p: (p / "events.jsonl").stat().st_mtime)
+    exit_event = None
+    try:
+        with open(last / "events.jsonl", encoding="utf-8", errors="replace") as fh:
+            for line in fh:
+                if '"exit"' not in line:
+                    continue
+                try:
+                    event = json.loads(line)
+                except ValueError:
+                    continue
+                if event.get("kind") == "exit":
+                    exit_event = event
+    except OSError as error:
+        return f"the previous run {last.name}: events unreadable ({error})"
+    if exit_event is None:
+        return f"the previous run {last.name} ended without an exit event (killed or crashed)"
+    data = exit_event.get("data") or {}
+    if data.get("clean") is not True:
+        return (f"the previous run {last.name} exited abnormally "
+                f"(status {data.get('exit_status')}: {exit_event.get('message', '')})")
+    return None
+
+
+def hold_reason(cfg: VscbfConfig, run_dir: Path, *, once: bool) -> str | None:
+    """Why this service must come up held (no motion until an operator's ``start``), or None.
+
+    ``--once`` (an operator at the command line) is never held.
+    """
+    if once:
+        return None
+    why = previous_run_abnormal(run_dir.parent, run_dir)
+    if why is None and cfg.service.start_held:
+        why = "service.start_held: every start waits for an operator"
+    return why
 
 
 def _listening(host: str, port: int, timeout_s: float = 0.3) -> bool:
@@ -92,6 +180,23 @@ def start_mock_robot(cfg: VscbfConfig, config_path: Path) -> subprocess.Popen[by
                              svc.mock_robot_start_timeout_s)
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM when the parent dies, even by SIGKILL (Linux).
+
+    PR_SET_PDEATHSIG fires when the thread that forked exits: the service starts the
+    mock robot from its main thread, which lives as long as the service.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    if os.getppid() == 1:  # the parent died before prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def launch_mock_robot(
     cfg: VscbfConfig, backend: str, scene: str, timeout_s: float, *, quiet: bool = False
 ) -> subprocess.Popen[bytes]:
@@ -110,7 +215,7 @@ def launch_mock_robot(
     ]
     out = subprocess.DEVNULL if quiet else None
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=out,
-                            env={**os.environ, "MUJOCO_GL": "egl"})
+                            env={**os.environ, "MUJOCO_GL": "egl"}, preexec_fn=_die_with_parent)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -151,6 +256,55 @@ def build_camera(cfg: VscbfConfig, config_path: Path, robot: Any) -> tuple[Any, 
     return RecordingSource(_resolve(svc.recording, config_path), real_time=svc.replay_realtime), None, None
 
 
+def preflight(cfg: VscbfConfig, config_path: Path, run_dir: Path) -> None:
+    """Everything checked before anything connects or starts; ``ConfigError`` naming file and key.
+
+    The files the configuration names (the scene, validated as the simulator loads it;
+    the recording; the TLS certificates and the Zenoh configuration, built as the
+    session will be), and the runs directory writable. Nothing is opened on the network
+    and no process is started.
+    """
+    svc, tel = cfg.service, cfg.telemetry
+    if svc.camera == "sim" or svc.start_mock_robot:
+        from sim.scene import load_scene
+
+        try:
+            load_scene(_resolve(svc.scene, config_path))
+        except ConfigError as error:
+            raise ConfigError(str(error), file=config_path, key="service.scene") from error
+    if svc.camera == "replay":
+        recording = Path(_resolve(svc.recording, config_path))
+        if not recording.exists():
+            raise ConfigError(f"no such recording: {recording}", file=config_path, key="service.recording")
+    for key, name in tel.files().items():
+        file = Path(name)
+        if not file.is_file():
+            raise ConfigError(f"no such file: {file}", file=config_path, key=key)
+        try:
+            with open(file, "rb"):
+                pass
+        except OSError as error:
+            raise ConfigError(f"cannot read {file}: {error.strerror}", file=config_path, key=key) from error
+    from vscbf_service.telemetry.access import check_zenoh_config
+
+    try:
+        check_zenoh_config(tel)
+    except ConfigError as error:
+        if error.file is not None:
+            raise
+        message = str(error).removeprefix(f"{error.key}: ")
+        raise ConfigError(message, file=config_path, key=error.key or "telemetry") from error
+    root = run_dir.parent
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        probe = root / f".vscbf-write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as error:
+        raise ConfigError(f"the runs directory {root} is not writable: {error.strerror or error}",
+                          file=config_path, key="service.run_dir") from error
+
+
 def new_run_dir(cfg: VscbfConfig) -> Path:
     """``service.run_dir/<UTC time>-<robot>`` (relative run_dir: to the working directory)."""
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%S.%fZ")
@@ -176,6 +330,11 @@ def run_service(
     service: Service | None = None
     try:
         try:
+            preflight(cfg, config_path, run_dir)
+        except ConfigError as error:
+            log.error("bad configuration: %s", error, extra={"event": {"kind": "config_error"}})
+            return EXIT_CONFIG
+        try:
             mock = start_mock_robot(cfg, config_path)
             robot = RTDEClient.from_config(cfg)
             camera, pace_hz, scene = build_camera(cfg, config_path, robot)
@@ -193,9 +352,10 @@ def run_service(
             ids = (svc.object_marker_id, svc.place_marker_id, svc.obstacle_marker_ids)
             given = svc.obstacle_names or tuple(f"obstacle_{i}" for i in svc.obstacle_marker_ids)
             names = dict(zip(svc.obstacle_marker_ids, given, strict=True))
+        held = hold_reason(cfg, run_dir, once=once)
         telemetry = TelemetryPublisher(cfg.telemetry).start()
         service = Service(cfg, camera, robot, run_dir, telemetry=telemetry, notifier=notifier, once=once,
-                          pace_hz=pace_hz, obstacle_names=names, marker_ids=ids)
+                          pace_hz=pace_hz, obstacle_names=names, marker_ids=ids, held=held)
         # The camera first, in its own thread: opening it (a MuJoCo model and GL context, a
         # USB device) holds the interpreter long enough to starve the control program's
         # watchdog if the robot were already connected.
@@ -216,7 +376,14 @@ def run_service(
             service.abandon(f"robot: {error}")
             return EXIT_ROBOT_LOST
         service.install_signal_handlers()
+        pid_file = Path(cfg.service.run_dir) / PID_FILE
+        try:
+            pid_file.write_text(f"{os.getpid()}\n")
+        except OSError as error:
+            log.warning("cannot write %s (vscbf start will not find this service): %s", pid_file, error)
         status = service.run()
+        with contextlib.suppress(OSError):
+            pid_file.unlink()
         return status
     finally:
         for closer in (

@@ -80,6 +80,9 @@ from vscbf_service.telemetry.thumbnail import ImageWorker
 
 log = logging.getLogger("vscbf.service")
 
+#: how often a service running with filter.mode = "off" says so [s]
+UNFILTERED_WARNING_PERIOD_S = 60.0
+
 EVENTS_FILE = "events.jsonl"
 
 #: exit statuses of :meth:`Service.run`
@@ -88,6 +91,8 @@ EXIT_TASK_FAILED = 1
 EXIT_CONFIG = 2
 EXIT_ROBOT_LOST = 3
 EXIT_PROTECTIVE_STOP = 4
+#: the run record could not be written (a full or failing disk): the arm is stopped
+EXIT_RECORD_FAILED = 5
 
 #: faults that a good cycle clears
 _CYCLE_FAULTS = frozenset({
@@ -151,6 +156,7 @@ class Service:
         obstacle_names: dict[int, str] | None = None,
         marker_ids: tuple[int, int, tuple[int, ...]] = (0, 1, (2, 3, 4, 5)),
         clock: Callable[[], float] = time.monotonic,
+        held: str | None = None,
     ):
         self.cfg = cfg
         self.camera = camera
@@ -178,9 +184,13 @@ class Service:
         self.stats = ServiceStats()
         self.fault: Fault | None = None
         self.paused = False
+        #: why the service is held (no motion until an operator's ``start``), or None
+        self.held: str | None = held
         self.exit_status: int | None = None
         self.end_reason = ""
         self._stop_signal: int | None = None
+        self._start_requested: str | None = None
+        self._unfiltered_warned_s = -math.inf
         self._stop_cause = ""
         self._t0 = clock()
         self._loop_started_s = self._t0
@@ -203,13 +213,22 @@ class Service:
         self._stop_cause = self._stop_cause or cause
         self.slot.wake()
 
+    def request_start(self, sender: str) -> None:
+        """An operator's ``start`` from outside the loop (thread- and signal-safe): ends a hold."""
+        self._start_requested = sender
+        self.slot.wake()
+
     def install_signal_handlers(self) -> None:
-        """SIGTERM and SIGINT request a stop (main thread only)."""
+        """SIGTERM and SIGINT request a stop; SIGUSR1 (``vscbf start``) a start (main thread only)."""
         def handler(signum: int, _frame: FrameType | None) -> None:
             self.request_stop(f"signal {signal.Signals(signum).name}", signum)
 
+        def start_handler(_signum: int, _frame: FrameType | None) -> None:
+            self.request_start("local operator (vscbf start, SIGUSR1)")
+
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, handler)
+        signal.signal(signal.SIGUSR1, start_handler)
 
     # ---------------------------------------------------------------- events
 
@@ -217,8 +236,9 @@ class Service:
         """Service time [s] since start."""
         return self.clock() - self._t0
 
-    def event(self, kind: str, message: str, *, level: str = "info", **data: Any) -> None:
-        """Log, publish and record one event."""
+    def event(self, kind: str, message: str, *, level: str = "info", publish: bool = True,
+              **data: Any) -> None:
+        """Log, publish (unless ``publish`` is false: telemetry has it already) and record one event."""
         t = self.now_s()
         fields = {"kind": kind, "cause": message, "task_state": self.task.phase, **data}
         log.log(logging.getLevelName(level.upper()), "%s: %s", kind, message, extra={"event": fields})
@@ -226,7 +246,7 @@ class Service:
                   "task_state": self.task.phase, "data": data}
         self._event_seq += 1
         self.writer.write(EVENTS_FILE, record)
-        if self.telemetry is not None:
+        if self.telemetry is not None and publish:
             self.telemetry.publish_event(kind, message, level=level, t_s=t,
                                          data={"task_state": self.task.phase, **data})
 
@@ -281,12 +301,13 @@ class Service:
     def _status(self) -> None:
         if self.telemetry is not None:
             self.telemetry.set_status(
-                task_state=self.task.phase, paused=self.paused,
+                task_state=self.task.phase, paused=self.paused, held=self.held,
                 fault=None if self.fault is None else {"kind": self.fault.kind, "cause": self.fault.cause},
                 cycles=self.stats.cycles, frames_dropped=self.slot.dropped, min_h_m=self.stats.min_h,
             )
         self.notifier.status(
             f"{self.task.phase}{' (paused)' if self.paused else ''}"
+            f"{' (held: ' + self.held + ')' if self.held else ''}"
             f"{'' if self.fault is None else ' fault: ' + self.fault.kind}"
         )
 
@@ -298,11 +319,16 @@ class Service:
         if self.telemetry is not None:
             from vscbf_service.record.run_dir import config_as_dict
 
-            self.telemetry.set_config(config_as_dict(self.cfg))
+            served = config_as_dict(self.cfg)
+            served["telemetry"] = self.cfg.telemetry.public_dict()  # never the operators or key paths
+            self.telemetry.set_config(served)
         self.camera_thread.start_reading()
         self.event("started", f"service started: camera {self.camera.name}, run directory {self.run_dir}",
                    run_dir=str(self.run_dir))
-        self.notifier.ready(f"running: {self.task.phase}")
+        if self.held is not None:
+            self.event("held", f"held, the arm stopped, until an operator sends start: {self.held}",
+                       level="warning", reason=self.held)
+        self.notifier.ready(f"{'held' if self.held else 'running'}: {self.task.phase}")
         self._status()
         if self.marker_search is not None:
             self.marker_search.start()  # before _realtime: it must not inherit SCHED_FIFO
@@ -391,7 +417,20 @@ class Service:
         return EXIT_TASK_FAILED
 
     def _check_requests(self) -> int | None:
+        now = self.clock()
+        if self.cfg.filter.mode == "off" and now - self._unfiltered_warned_s >= UNFILTERED_WARNING_PERIOD_S:
+            self._unfiltered_warned_s = now
+            self.event("unfiltered", "filter.mode = 'off': the safety filter is off, u_nom goes to the arm "
+                       "unfiltered (filter.allow_unfiltered)", level="warning")
         if self.telemetry is not None:
+            # the audit: every command received and who sent it, in events.jsonl and the journal
+            for entry in self.telemetry.take_audit():
+                if entry.get("accepted"):
+                    self.event("command", f"received {entry['command']} from {entry['sender']}",
+                               publish=False, **entry)
+                else:
+                    self.event("commands_refused", f"{entry['count']} command(s) refused",
+                               level="warning", publish=False, **entry)
             # one command a pass: a stop stays pending in the inbox ("stop always wins")
             cmd = self.telemetry.poll_command()
             if cmd is Command.STOP:
@@ -401,10 +440,29 @@ class Service:
                 self._stop_arm("paused")
                 self.event("paused", "pause command")
                 self._status()
+            elif cmd is Command.START:
+                self.request_start("Zenoh start command")
             elif cmd is Command.RESUME and self.paused:
                 self.paused = False
                 self.event("resumed", "resume command")
                 self._status()
+        if self._start_requested is not None:
+            sender, self._start_requested = self._start_requested, None
+            if self.held is not None:
+                self.event("start", f"started by an operator ({sender}) after: {self.held}", sender=sender)
+                self.held = None
+                self._status()
+        if self.writer.error is not None:  # a run without its record must not go on
+            detected = self.clock()
+            sent = self._stop_arm("run record failed")
+            if not self.task.finished:
+                self.task.stop("the run record cannot be written", self._task_time_s)
+                self._drain_task_events()
+            self.end_reason = f"run record: {self.writer.error}"
+            self.event("record_failed", f"the run record cannot be written, the arm is stopped: "
+                       f"{self.writer.error}", level="error", stop_sent_s=sent - self._t0,
+                       detection_to_stop_ms=(sent - detected) * 1e3)
+            return EXIT_RECORD_FAILED
         if not self._stop_cause:
             return None
         detected = self.clock()
@@ -535,12 +593,12 @@ class Service:
         obstacles = obstacle_measurements(result, self.obstacle_names, self.size_px)
         bad_depth = [self.obstacle_names[o.marker_id] for o in result.obstacles
                      if o.outcome is Outcome.MISSING_DEPTH]
-        if self.paused or self.task.finished:
+        if self.paused or self.held is not None or self.task.finished:
             try:
                 step = self.core.step(q, dt, None, obstacles, phase=self.task.phase)
             except VscbfError as error:
                 step = self._idle_step(self.task.phase, str(error))
-            why = "paused" if self.paused else ""
+            why = "paused" if self.paused else ("held" if self.held is not None else "")
             self._after(frame, arrival_s, state, result, None, step, np.zeros(6), why, None, obstacles, t0)
             if self._moving:
                 self._stop_arm("holding")
@@ -726,6 +784,10 @@ class Service:
                                          CycleContext(self.now_s(), self.task.phase, q, None, None, 0.0))
         summary = self.summary()
         self.event("exit", f"service exits: {self.end_reason or self.task.phase}",
-                   completed=summary["completed"], min_h=summary["min_h"])
+                   completed=summary["completed"], min_h=summary["min_h"],
+                   exit_status=self.exit_status, clean=self.exit_status == EXIT_OK)
         self.writer.close()
-        (self.run_dir / SUMMARY_FILE).write_text(json.dumps(jsonable(summary), indent=2))
+        try:
+            (self.run_dir / SUMMARY_FILE).write_text(json.dumps(jsonable(summary), indent=2))
+        except OSError as error:
+            log.error("cannot write %s: %s", self.run_dir / SUMMARY_FILE, error)
