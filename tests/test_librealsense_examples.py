@@ -61,19 +61,26 @@ def test_read_bag_example(bag):
 def test_align_depth2color_example(bag):
     """Depth aligned to colour, far background greyed.
 
-    pyrealsense2's syncer may drop the first set or pair a depth frame with another
-    number's colour frame; every (depth, colour) pair that both print must print the same.
+    The example plays in real time, going round the file. pyrealsense2's syncer may drop
+    a set or pair a depth frame with another number's colour frame; under load it did so
+    for most sets of a run (2 of 12 sets well paired), and then its aligned depth is not
+    that frame number's either. So both play three times round; every (depth, colour)
+    pair of one number that both print must print the same, and rsbag prints every such
+    pair, the same each time round.
     """
-    theirs = with_pyrealsense2("align", bag, FRAMES + 2)
-    ours = EXAMPLES["align"](rsbag, str(bag), FRAMES + 2)
+    count = 3 * FRAMES
+    theirs = with_pyrealsense2("align", bag, count)
+    ours = EXAMPLES["align"](rsbag, str(bag), count)
     assert ours[:2] == theirs[:2] == ["product line D400", "Depth Scale is: 9.999999747378752e-05"]
 
     def by_pair(lines):
         return {tuple(line.split()[1:4:2]): line for line in lines[2:]}
 
     mine, want = by_pair(ours), by_pair(theirs)
-    assert all(d == c for d, c in mine)  # rsbag pairs frames of one number
+    assert sorted(mine) == [(str(n), str(n)) for n in range(100, 100 + FRAMES)]  # one number a pair
+    assert len(set(ours[2:])) == FRAMES  # the same line each time round
+    assert len(theirs) == len(ours) == count + 2
     common = set(mine) & set(want)
-    assert len(common) >= FRAMES - 1
+    assert common, theirs  # pyrealsense2 paired at least one set well
     for pair in common:
         assert mine[pair] == want[pair]
