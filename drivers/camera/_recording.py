@@ -5,11 +5,13 @@ The two container readers (:mod:`._ros1`, :mod:`._rosbag2`) turn a file into a
 a generator of decoded frames (:class:`RawFrame`) in recording order. The
 pyrealsense2-like surface (:mod:`.rsbag`) and the camera source are built on that.
 
-Every problem with a file is a :class:`RecordingError` (a :class:`CameraError`) naming
-the file. It is deliberately not a ``RuntimeError``: code written for pyrealsense2
-ends its playback loop on ``RuntimeError``, and a corrupt file must not pass for the
-end of one. The end itself is :class:`EndOfRecording`, a ``RuntimeError`` as in
-pyrealsense2.
+Every problem with a file is a :class:`RecordingError` naming the file: a
+:class:`CameraError` (the project's hierarchy) and a ``RuntimeError``, which is what
+pyrealsense2 raises for a file it cannot play, so code written for pyrealsense2
+catches it where it caught pyrealsense2's. The end of a file is
+:class:`EndOfRecording`, a RecordingError too (pyrealsense2 raises ``RuntimeError``
+"Frame didn't arrive"); code that must tell a corrupt file from its end catches
+EndOfRecording first.
 """
 
 from __future__ import annotations
@@ -27,8 +29,11 @@ import numpy as np
 from vscbf_service.errors import CameraError
 
 
-class RecordingError(CameraError):
-    """A recording is missing, empty, truncated, corrupt, or in a layout that is not supported."""
+class RecordingError(CameraError, RuntimeError):
+    """A recording is missing, empty, truncated, corrupt, or in a layout that is not supported.
+
+    A ``RuntimeError`` as well, as pyrealsense2's errors for such files are.
+    """
 
     def __init__(self, path: str | Path, problem: str):
         self.path = str(path)
@@ -36,7 +41,7 @@ class RecordingError(CameraError):
         super().__init__(f"{self.path}: {problem}")
 
 
-class EndOfRecording(RecordingError, RuntimeError):  # noqa: N818 - an end, not an error
+class EndOfRecording(RecordingError):  # noqa: N818 - an end, not an error
     """Playback reached the end of the file (pyrealsense2 raises ``RuntimeError`` here too)."""
 
 
@@ -182,10 +187,14 @@ class Recording(abc.ABC):
     depth_units_m: float | None
     #: time of the last message since the start [ns]
     duration_ns: int
+    #: the device's camera info as recorded (``{"Name": "Intel RealSense D435I", ...}``)
+    device_info: dict[str, str] = {}  # noqa: RUF012 - replaced per instance by the readers
+    #: each sensor's camera info by sensor index (``{0: {"Name": "Stereo Module"}, ...}``)
+    sensor_info: dict[int, dict[str, str]] = {}  # noqa: RUF012 - as above
 
     @abc.abstractmethod
-    def frames(self) -> Iterator[RawFrame]:
-        """Decoded video frames of every stream, from the start, in recording order."""
+    def frames(self, start_ns: int = 0) -> Iterator[RawFrame]:
+        """Decoded video frames of every stream in recording order, from ``start_ns`` after the start [ns]."""
 
     def joint_states(self, topic: str) -> list[tuple[int, tuple[float, ...]]]:
         """``(time_ns since the start, joint positions [rad])`` recorded on ``topic`` (none by default)."""
@@ -245,7 +254,10 @@ def unpack_rows(
     wire = np.dtype(dtype).newbyteorder(">" if big_endian else "<")
     pixels = np.ascontiguousarray(rows).view(wire)
     pixels = pixels.astype(dtype, copy=False).reshape((h, w, channels) if channels > 1 else (h, w))
-    return check_image(path, spec, np.array(pixels), where)
+    if not pixels.flags.aligned:  # a view of the message at an odd offset: copy, as numpy prefers
+        pixels = pixels.copy()
+    # otherwise a read-only view of the decoded message (the buffer stays alive with it)
+    return check_image(path, spec, pixels, where)
 
 
 def parse_key_values(text: str) -> dict[str, str]:
@@ -265,5 +277,7 @@ def f32(value: float) -> float:
 
 #: stream topics: /device_<d>/sensor_<s>/<Kind>_<i>/...
 STREAM_TOPIC = re.compile(r"^/device_(\d+)/sensor_(\d+)/(Depth|Color)_(\d+)/(.+)$")
+#: info topics: /device_<d>/info and /device_<d>/sensor_<s>/info
+INFO_TOPIC = re.compile(r"^/device_(\d+)(?:/sensor_(\d+))?/info$")
 #: option topics: /device_<d>/sensor_<s>/option/<Name>/value
 OPTION_TOPIC = re.compile(r"^/device_(\d+)/sensor_(\d+)/option/([^/]+)/value$")

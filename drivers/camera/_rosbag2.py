@@ -17,15 +17,19 @@ bgr8"``) and ``.../image/data/compressedDepth`` (``"16UC1; compressedDepth png"`
 
 from __future__ import annotations
 
+import functools
 import re
 import sqlite3
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import deflate
+import imagecodecs
 import numpy as np
 
 from drivers.camera._recording import (
+    INFO_TOPIC,
     OPTION_TOPIC,
     ROS_ENCODINGS,
     STREAM_TOPIC,
@@ -59,15 +63,122 @@ def _database_size(header: bytes) -> int | None:
     return page_size * pages if pages and change == valid_for else None
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+#: PNG colour types this module decodes itself: channels per pixel (grey, RGB, grey+alpha, RGBA)
+_PNG_CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}
+
+
+def simple_png(payload: np.ndarray) -> np.ndarray | None:
+    """A PNG whose rows all have filter None, or all Sub, decoded; None for any other PNG.
+
+    librealsense writes depth as 16-bit greyscale PNG without row filters and colour as
+    8-bit RGB with the Sub filter on every row, at zlib's fastest level. Such a file is
+    an inflate (libdeflate, to the known size), for Sub a running sum along each row
+    (imagecodecs' delta decoder, byte by byte per channel, modulo 256, as PNG defines
+    it) and for 16 bits a byte swap: about twice as fast as libpng for colour and six
+    times for depth. Anything else (other filters, palettes, interlacing, bit depths
+    under 8) returns None, for libpng. Pixels are (h, w) or (h, w, channels) in the
+    file's channel order.
+    """
+    data = np.ascontiguousarray(payload, dtype=np.uint8).data.cast("B")  # a memoryview: no copy
+    if data[:8] != _PNG_SIGNATURE:
+        return None
+    pos, header, idat = 8, None, []
+    while pos + 8 <= len(data):
+        length = int.from_bytes(data[pos : pos + 4], "big")
+        kind = data[pos + 4 : pos + 8]
+        body = data[pos + 8 : pos + 8 + length]
+        if len(body) != length:
+            return None
+        if kind == b"IHDR":
+            header = body
+        elif kind == b"IDAT":
+            idat.append(body)
+        elif kind == b"IEND":
+            break
+        pos += 12 + length
+    if header is None or len(header) != 13 or not idat:
+        return None
+    width, height = int.from_bytes(header[0:4], "big"), int.from_bytes(header[4:8], "big")
+    depth, colour, interlace = header[8], header[9], header[12]
+    channels = _PNG_CHANNELS.get(colour)
+    if channels is None or interlace != 0 or depth not in (8, 16) or not width or not height:
+        return None
+    item = depth // 8
+    pixel_bytes = channels * item
+    stride = 1 + width * pixel_bytes
+    try:
+        raw = deflate.zlib_decompress(idat[0] if len(idat) == 1 else b"".join(idat), stride * height)
+    except deflate.DeflateError:
+        return None  # let libpng say what is wrong
+    if len(raw) != stride * height:
+        return None
+    rows = np.frombuffer(raw, np.uint8).reshape(height, stride)
+    filters = rows[:, 0]
+    if filters.any() and not (filters == 1).all():
+        return None  # Up, Average, Paeth or a mix: libpng's
+    lanes = rows[:, 1:].reshape(height, width, pixel_bytes)  # a view, each pixel's bytes
+    if filters[0] == 1:  # Sub: each byte plus the same byte of the pixel on its left
+        lanes = imagecodecs.delta_decode(lanes, axis=1)  # a new array
+    shape = (height, width) if channels == 1 else (height, width, channels)
+    if item == 1:
+        return np.ascontiguousarray(lanes).reshape(shape)
+    return lanes.view(">u2").astype(np.uint16).reshape(shape)
+
+
+def decode_image(payload: np.ndarray) -> np.ndarray | None:
+    """A compressed image's pixels, colour channels in the file's order (RGB, RGBA); None if corrupt.
+
+    PNG (what librealsense writes) by :func:`simple_png` when its rows are as
+    librealsense filters them, else by libpng through imagecodecs (which gives the
+    file's channel order, and decodes colour frames about twice as fast as OpenCV);
+    anything else (JPEG from other writers) by OpenCV, reordered from its BGR.
+    """
+    if not payload.size:
+        return None
+    if payload[:8].tobytes() == _PNG_SIGNATURE:
+        simple = simple_png(payload)
+        if simple is not None:
+            return simple
+        try:
+            image: np.ndarray = imagecodecs.png_decode(payload)  # type: ignore[arg-type]  # any buffer
+        except imagecodecs.PngError:
+            return None
+        return image
+    import cv2
+
+    decoded = cv2.imdecode(payload, cv2.IMREAD_UNCHANGED)
+    if decoded is not None and decoded.ndim == 3 and decoded.shape[2] in (3, 4):
+        decoded = decoded[..., [2, 1, 0, 3][: decoded.shape[2]]]
+    return decoded
+
+
+#: (stream format, channels decoded) -> the decoded channels (file order, RGB[A]) that make it
+_CHANNELS_FROM_FILE: dict[tuple[str, int], list[int]] = {
+    ("bgr8", 3): [2, 1, 0],
+    ("rgb8", 4): [0, 1, 2],
+    ("bgr8", 4): [2, 1, 0],
+    ("bgra8", 4): [2, 1, 0, 3],
+}
+
+
+@functools.cache
+def _typestore() -> Any:
+    """Rosbags' ROS2 typestore, built once (building one takes about 0.1 s)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_HUMBLE)
+
+
 class Rosbag2Recording(Recording):
     """An open rosbag2 .db3 recording."""
 
     def __init__(self, path: Path):
-        from rosbags.typesys import Stores, get_typestore
-
         self.path = path
         self._db: sqlite3.Connection | None = None
-        self._ts = get_typestore(Stores.ROS2_HUMBLE)
+        self._ts = _typestore()
         size = path.stat().st_size
         if size == 0:
             raise self.error("the file is empty (no SQLite database)")
@@ -146,6 +257,17 @@ class Rosbag2Recording(Recording):
             if typ not in ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"):
                 raise self.error(f"{name}: frames of type {typ} are not supported")
             self._frame_topics[topic_id] = streams[prefix]
+        counts = dict(self._sql("SELECT topic_id, COUNT(*) FROM messages GROUP BY topic_id").fetchall())
+        frames_of: dict[str, int] = {}
+        for topic_id, spec in self._frame_topics.items():
+            frames_of[spec.name] = frames_of.get(spec.name, 0) + int(counts.get(topic_id, 0))
+        for _topic_id, (name, _typ) in sorted(self._topics.items()):
+            m = STREAM_TOPIC.match(name)
+            if m and m.group(5) == "info" and frames_of.get(f"{m.group(3)}_{m.group(4)}", 0) == 0:
+                raise self.error(
+                    f"stream {m.group(3)}_{m.group(4)} is recorded ({name}) but has no frames "
+                    "(the recording stopped before its first frame?)"
+                )
         if not streams:
             raise self.error("no depth or colour frames in the recording")
         for topic_id, (name, _typ) in self._topics.items():
@@ -154,6 +276,17 @@ class Rosbag2Recording(Recording):
                     self._metadata_topics[topic_id] = spec
         self.streams = tuple(streams.values())
 
+        self.device_info, self.sensor_info = {}, {}
+        for topic_id, (name, typ) in sorted(self._topics.items()):
+            m = INFO_TOPIC.match(name)
+            if m is None or typ != "std_msgs/msg/String":
+                continue
+            query = "SELECT data FROM messages WHERE topic_id=? ORDER BY timestamp, id"
+            found = self._sql(query, (topic_id,))
+            sensor = m.group(2)
+            target = self.device_info if sensor is None else self.sensor_info.setdefault(int(sensor), {})
+            for (data,) in found.fetchall():
+                target.update(parse_key_values(str(self._deserialize(data, typ, name).data)))
         self.depth_units_m = None
         depth_sensors = {s.sensor for s in self.streams if s.kind is StreamKind.DEPTH}
         for topic_id, (name, typ) in self._topics.items():
@@ -225,45 +358,43 @@ class Rosbag2Recording(Recording):
             if (int(msg.width), int(msg.height)) != (spec.intrinsics.width, spec.intrinsics.height):
                 raise self.error(f"{where}: image is {msg.width}x{msg.height}, the stream says otherwise")
             return unpack_rows(self.path, spec, msg.data, int(msg.step), bool(msg.is_bigendian), where)
-        import cv2
-
         fmt = str(msg.format)
         payload = np.asarray(msg.data, dtype=np.uint8)
         if "compressedDepth" in fmt:
             if not fmt.lower().startswith(("16uc1", "mono16")):
                 raise self.error(f"{where}: compressedDepth {fmt!r} is not supported (need 16UC1)")
             payload = payload[COMPRESSED_DEPTH_HEADER:]
-        image = cv2.imdecode(payload, cv2.IMREAD_UNCHANGED) if payload.size else None
+        image = decode_image(payload)
         if image is None:
             raise self.error(f"{where}: cannot decode the {fmt!r} image (corrupt)")
-        if image.ndim == 3:  # OpenCV decodes to BGR(A)
-            code = {
-                ("rgb8", 3): cv2.COLOR_BGR2RGB,
-                ("rgba8", 4): cv2.COLOR_BGRA2RGBA,
-                ("rgb8", 4): cv2.COLOR_BGRA2RGB,
-                ("bgr8", 4): cv2.COLOR_BGRA2BGR,
-            }.get((spec.format, image.shape[2]))
-            if code is not None:
-                image = cv2.cvtColor(image, code)
+        if image.ndim == 3:  # channels in the file's order (RGB, RGBA): the stream's order
+            order = _CHANNELS_FROM_FILE.get((spec.format, image.shape[2]))
+            if order is not None:
+                image = image[..., order]
         return check_image(self.path, spec, np.ascontiguousarray(image), where)
 
-    def frames(self) -> Iterator[RawFrame]:
-        """Decoded frames in recording order, each with its metadata's number and timestamp."""
+    def frames(self, start_ns: int = 0) -> Iterator[RawFrame]:
+        """Decoded frames in recording order, each with its metadata's number and timestamp.
+
+        Decoded one by one in this thread: on the 2-core machine this was measured on,
+        worker threads made replay slower (alternating plays of a 640x480 .db3 under
+        load: 461 framesets/s in line, 292 with one decoding thread, 310 with two).
+        """
         ids = sorted(set(self._frame_topics) | set(self._metadata_topics))
         marks = ",".join("?" * len(ids))
         pending: dict[str, tuple[np.ndarray, int]] = {}
         counters: dict[str, int] = {}
 
         def fallback(spec: StreamSpec) -> RawFrame:
-            data, t = pending.pop(spec.name)
+            pixels, t = pending.pop(spec.name)
             counters[spec.name] = counters.get(spec.name, 0) + 1
-            return RawFrame(spec, data, counters[spec.name], t * 1e-6, t)
+            return RawFrame(spec, pixels, counters[spec.name], t * 1e-6, t, "Hardware Clock")
 
         try:
             cursor = self._sql(
                 f"SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN ({marks}) "
-                "ORDER BY timestamp, id",
-                ids,
+                "AND timestamp >= ? ORDER BY timestamp, id",
+                [*ids, self._start_ns + start_ns],
             )
             for topic_id, stamp, data in cursor:
                 name, msgtype = self._topics[topic_id]
@@ -280,21 +411,15 @@ class Rosbag2Recording(Recording):
                 if spec.name not in pending:
                     continue
                 meta = parse_key_values(str(self._deserialize(data, msgtype, where).data))
-                frame_data, t_frame = pending.pop(spec.name)
+                pixels, t_frame = pending.pop(spec.name)
                 try:
                     number = int(meta["Frame number"])
                     timestamp_ms = float(meta["timestamp"])
                 except (KeyError, ValueError) as error:
                     raise self.error(f"{where}: metadata without a frame number or timestamp") from error
                 counters[spec.name] = number
-                yield RawFrame(
-                    spec,
-                    frame_data,
-                    number,
-                    timestamp_ms,
-                    t_frame,
-                    meta.get("timestamp_domain", "Hardware Clock"),
-                )
+                domain = meta.get("timestamp_domain", "Hardware Clock")
+                yield RawFrame(spec, pixels, number, timestamp_ms, t_frame, domain)
         except sqlite3.Error as error:
             raise self.error(f"corrupt SQLite database while reading frames ({error})") from error
         for spec in self.streams:

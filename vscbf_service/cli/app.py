@@ -74,6 +74,13 @@ def _cmd_bench_control(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_replay(args: argparse.Namespace) -> int:
+    from vscbf_service.bench.replay import bench_replay
+
+    print(_dump(bench_replay(frames=args.frames, repeats=args.repeats)))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -123,6 +130,12 @@ def build_parser() -> argparse.ArgumentParser:
     svc.add_argument("--rates", type=float, nargs="+", default=None,
                      help="camera rates to try for max_rate_hz [Hz] (default 30 60 90 120 150 200 250)")
     svc.set_defaults(func=_cmd_bench_service)
+    rep = bench_sub.add_parser(
+        "replay", help="decoding 640x480 .bag and .db3 recordings: rsbag against pyrealsense2, side by side"
+    )
+    rep.add_argument("--frames", type=int, default=300, help="frame pairs per recording (default 300)")
+    rep.add_argument("--repeats", type=int, default=5, help="timed plays per side and file (default 5)")
+    rep.set_defaults(func=_cmd_bench_replay)
     # the modules that add subcommands of their own, each with register(subparsers)
     from sim.mock_robot import cli as mock_robot_cli
     from vscbf_service.cli import certs, experiment, recordings, report
