@@ -131,6 +131,41 @@ def test_approach_grasp_lift_are_reference_motions_with_a_gripper_action(kin):
     assert seq.phase == "failed" and "approach: did not arrive within 0.3 s" in seq.failure
 
 
+def _integrate(seq: TaskSequencer, res: PerceptionResult, q: np.ndarray, t: float, cycles: int,
+               achieved: float) -> tuple[np.ndarray, float]:
+    """Cycles of one phase in which the arm makes ``achieved`` of the commanded joint motion."""
+    phase = seq.phase
+    for _ in range(cycles):
+        t += DT
+        step = seq.step(t, q, res, None)
+        if seq.phase != phase or step.u_reference_rad_s is None:
+            break
+        q = q + achieved * DT * step.u_reference_rad_s
+    return q, t
+
+
+def test_a_slow_move_that_keeps_progressing_arrives_and_a_stalled_one_fails(kin):
+    timeout_s = 1.0
+    seq = TaskSequencer(make_cfg(hold_s=0.0, move_timeout_s=timeout_s), kin, (640, 480))
+    target = result(point(0, (461.0, 460.0)))
+    _, t = run(seq, target, 17)
+    assert seq.phase == "approach"
+    t_start = t
+    # a fifth of the commanded motion: the move takes several times move_timeout_s, yet arrives
+    q, t = _integrate(seq, target, np.asarray(Q_START, dtype=float), t, 3000, achieved=0.2)
+    assert seq.phase != "failed", seq.failure
+    assert seq.phase == "grasp", seq.phase
+    assert t - t_start > 3 * timeout_s, t - t_start
+    # the lift, stalled halfway (the arm stops moving): it fails move_timeout_s after its last progress
+    q, t = _integrate(seq, target, q, t, int(3 * timeout_s / DT), achieved=0.0)  # the gripper closes
+    assert seq.phase == "lift", seq.phase
+    q, t = _integrate(seq, target, q, t, 10, achieved=1.0)
+    t_moved = t
+    _, t = _integrate(seq, target, q, t, int(3 * timeout_s / DT), achieved=0.0)
+    assert seq.phase == "failed" and "lift: did not arrive within 1 s of its last progress" in seq.failure
+    assert t - t_moved == pytest.approx(timeout_s, abs=3 * DT)
+
+
 def test_the_gripper_phase_holds_still_and_closes(kin):
     seq = TaskSequencer(make_cfg(gripper_s=0.2), kin, (640, 480))
     seq._go("grasp", "test", 0.0)

@@ -401,6 +401,7 @@ class TaskConfig:
     max_rate_rad_s: float = 0.5
     move_gain_per_s: float = 2.0
     move_tolerance_m: float = 0.002
+    #: a scripted move fails when it has come no closer to its goal (by move_tolerance_m or a tenth) this long
     move_timeout_s: float = 8.0
     gripper_s: float = 0.8
     #: a placed object lies within this of the place marker's centre (horizontally)

@@ -21,9 +21,11 @@ The phases (the experiment in ``sim.experiment`` runs the same ones):
 5. ``lower`` onto the place marker; ``release``: open; ``retreat``: up; ``done``.
 
 A servo phase whose target stays out of sight longer than ``lost_timeout_s``, or that
-does not converge in ``servo_timeout_s``, and a move that does not arrive within
-``move_timeout_s``, end the task in ``failed``; an operator's stop ends it in
-``stopped``. Every scripted motion is a reference velocity that still passes through the
+does not converge in ``servo_timeout_s``, and a move that has come no closer to its goal
+(by ``move_tolerance_m``, or a tenth of the distance) for ``move_timeout_s``, end the
+task in ``failed``: a move held up by the safety filter or stuck fails, a slow one (an arm
+stopped now and then by a stale frame, a speed cap) still arrives. An operator's stop ends
+it in ``stopped``. Every scripted motion is a reference velocity that still passes through the
 safety filter.
 """
 
@@ -104,6 +106,9 @@ class _Move:
 
     goals: list[tuple[np.ndarray, np.ndarray]]
     started_s: float
+    #: the least distance to the current goal so far [m] and when it last shrank (``_moving``) [s]
+    best_m: float = math.inf
+    progress_s: float = math.nan
 
 
 class TaskSequencer:
@@ -295,13 +300,21 @@ class TaskSequencer:
             R, p = self.kin.flange_pose(q)
             rise = s.lift_m if self.phase == "lift" else s.retreat_m
             move = self._move = _Move([(p + np.array([0.0, 0.0, rise]), R)], t_s)
-        if t_s - move.started_s > s.move_timeout_s:
-            self.fail(f"{self.phase}: did not arrive within {s.move_timeout_s:g} s", t_s)
-            return None
         p_goal, R_goal = move.goals[0]
         u, err = cartesian_velocity(self.kin, q, p_goal, R_goal, s)
+        if math.isnan(move.progress_s):
+            move.progress_s = move.started_s
+        # progress: closer by the tolerance, or by a tenth near the goal (the gain's approach is
+        # exponential, so the last millimetres come in ever smaller steps)
+        if err < move.best_m - min(s.move_tolerance_m, 0.1 * move.best_m):
+            move.best_m, move.progress_s = err, t_s
+        if err >= s.move_tolerance_m and t_s - move.progress_s > s.move_timeout_s:
+            self.fail(f"{self.phase}: did not arrive within {s.move_timeout_s:g} s of its last progress "
+                      f"({err * 1e3:.0f} mm from the goal, {t_s - move.started_s:.1f} s into the move)", t_s)
+            return None
         if err < s.move_tolerance_m:
             move.goals.pop(0)
+            move.best_m, move.progress_s = math.inf, t_s
             if not move.goals:
                 nxt = _AFTER_MOVE[self.phase]
                 self._go(nxt, f"{self.phase}: arrived within {s.move_tolerance_m * 1e3:g} mm", t_s)
