@@ -13,11 +13,8 @@ from sim.scene.markers import marker_texture
 from sim.scene.spec import CameraTruthSpec, MarkerSpec, ObstacleSpec, SceneSpec
 from sim.scene.ur3 import (
     _ARMATURE,
-    _FINGER_LENGTH_M,
-    _FINGER_THICKNESS_M,
     _JOINT_LIMITS_RAD,
     _LINKS,
-    _PALM_LENGTH_M,
     _SERVO_KP,
     _SERVO_KV,
     ARM_JOINTS,
@@ -30,6 +27,16 @@ from sim.scene.ur3 import (
     _yaw_quat,
 )
 from vscbf_service.control.camera_model import rpy_matrix
+from vscbf_service.control.robot_geometry import (
+    ARM_SHAPES,
+    CAMERA_HOUSING_CENTRE_M,
+    CAMERA_HOUSING_HALF_EXTENTS_M,
+    FINGER_PAD_HALF_EXTENTS_M,
+    FINGER_PAD_IN_BODY_M,
+    PALM,
+    RobotShape,
+    finger_body_xyz,
+)
 from vscbf_service.errors import ConfigError
 
 # --------------------------------------------------------------------------- MJCF
@@ -158,6 +165,7 @@ def _add_arm(world: ET.Element, scene: SceneSpec) -> None:
         diaginertia="0.0030531654454 0.0030531654454 0.005625",
     )
     _geom(body, "visual", type="mesh", mesh="base", material="ur_grey")
+    links: dict[str, ET.Element] = {}
     for i, (name, joint, xyz, rpy, axis, (lo, hi), mass, com, inertia, mesh) in enumerate(_LINKS):
         body = ET.SubElement(body, "body", name=name, pos=_fmt(xyz), quat=_rpy_quat(rpy), gravcomp="1")
         ET.SubElement(body, "inertial", pos=_fmt(com), mass=str(mass), diaginertia=_fmt(inertia))
@@ -171,18 +179,11 @@ def _add_arm(world: ET.Element, scene: SceneSpec) -> None:
             actuatorgravcomp="true",
         )
         _geom(body, "visual", type="mesh", mesh=mesh, material="ur_blue" if i % 2 else "ur_grey")
-    # the flange: wrist_3's disc, axis along the link's y
-    _geom(
-        body,
-        "collision",
-        name="flange",
-        type="cylinder",
-        size="0.032 0.012",
-        pos="0 0.068 0",
-        quat=_rpy_quat((math.pi / 2, 0, 0)),
-        material="dark",
-        group="1",
-    )
+        links[name] = body
+    # the arm's shapes of control.robot_geometry: the flange (wrist_3's disc) collides; the
+    # links' capsules are drawn only (hidden group 4: not in the camera, no contacts)
+    for shape in ARM_SHAPES:
+        _shape_geom(links[shape.frame], shape)
     tool0 = ET.SubElement(
         body,
         "body",
@@ -195,6 +196,24 @@ def _add_arm(world: ET.Element, scene: SceneSpec) -> None:
     _add_camera(tool0, scene.camera)
 
 
+def _shape_geom(parent: ET.Element, shape: RobotShape, **attrs: str) -> ET.Element:
+    """A geom of a :class:`RobotShape` in its frame's body."""
+    if shape.sim_collides:
+        style = {"material": "dark", "group": "1"}
+    else:
+        style = {"rgba": "0.9 0.4 0.1 0.3", "group": "4"}
+    return _geom(
+        parent,
+        "collision" if shape.sim_collides else "visual",
+        name=shape.name,
+        type=shape.kind,
+        size=_fmt(shape.size),
+        pos=_fmt(shape.xyz),
+        quat=_rpy_quat(shape.rpy),
+        **{**style, **attrs},
+    )
+
+
 def _add_gripper(tool0: ET.Element) -> None:
     gripper = ET.SubElement(tool0, "body", name="gripper", gravcomp="1")
     _geom(
@@ -202,8 +221,8 @@ def _add_gripper(tool0: ET.Element) -> None:
         "collision",
         name="palm",
         type="box",
-        size=f"0.055 0.016 {_PALM_LENGTH_M / 2}",
-        pos=f"0 0 {_PALM_LENGTH_M / 2}",
+        size=_fmt(PALM.size),
+        pos=_fmt(PALM.xyz),
         material="dark",
         group="1",
         mass="0.3",
@@ -215,7 +234,7 @@ def _add_gripper(tool0: ET.Element) -> None:
             "body",
             name=f"finger_{side}",
             gravcomp="1",
-            pos=f"{sign * (half_open + _FINGER_THICKNESS_M / 2)} 0 {_PALM_LENGTH_M}",
+            pos=_fmt(finger_body_xyz(sign)),
         )
         # joint value s = how far the finger has closed from fully open [m]
         ET.SubElement(
@@ -233,8 +252,8 @@ def _add_gripper(tool0: ET.Element) -> None:
             "collision",
             name=f"finger_{side}_pad",
             type="box",
-            size=f"{_FINGER_THICKNESS_M / 2} 0.012 {_FINGER_LENGTH_M / 2}",
-            pos=f"0 0 {_FINGER_LENGTH_M / 2}",
+            size=_fmt(FINGER_PAD_HALF_EXTENTS_M),
+            pos=_fmt(FINGER_PAD_IN_BODY_M),
             material="ur_grey",
             group="1",
             mass="0.05",
@@ -258,8 +277,8 @@ def _add_camera(tool0: ET.Element, cam: CameraTruthSpec) -> None:
         "collision",
         name="camera_housing",
         type="box",
-        size="0.045 0.0125 0.0125",
-        pos="0.0 0 -0.0135",
+        size=_fmt(CAMERA_HOUSING_HALF_EXTENTS_M),
+        pos=_fmt(CAMERA_HOUSING_CENTRE_M),
         material="dark",
         group="1",
         mass="0.072",

@@ -11,6 +11,12 @@ import numpy as np
 
 from vscbf_service.control.camera_model import rpy_matrix
 from vscbf_service.control.kinematics import ur3_urdf_path
+from vscbf_service.control.robot_geometry import (
+    FINGER_LENGTH_M,
+    FINGER_THICKNESS_M,
+    PALM_LENGTH_M,
+)
+from vscbf_service.control.robot_geometry import GRIPPER_MAX_OPENING_M as GRIPPER_MAX_OPENING_M
 
 ARM_JOINTS = (
     "shoulder_pan_joint",
@@ -129,10 +135,10 @@ _SERVO_KP = (4000.0, 4000.0, 2000.0, 500.0, 500.0, 500.0)
 _SERVO_KV = (80.0, 80.0, 40.0, 10.0, 10.0, 10.0)
 _ARMATURE = (0.2, 0.2, 0.1, 0.02, 0.02, 0.02)
 
-GRIPPER_MAX_OPENING_M = 0.09
-_PALM_LENGTH_M = 0.04
-_FINGER_LENGTH_M = 0.06
-_FINGER_THICKNESS_M = 0.008
+# the gripper's and camera's sizes are the controller's (one source of truth)
+_PALM_LENGTH_M = PALM_LENGTH_M
+_FINGER_LENGTH_M = FINGER_LENGTH_M
+_FINGER_THICKNESS_M = FINGER_THICKNESS_M
 
 
 def _fmt(values: Sequence[float] | np.ndarray) -> str:

@@ -74,6 +74,15 @@ class UR3Kinematics:
         self.lower_limits_rad = np.array(self.model.lowerPositionLimit)
         self.upper_limits_rad = np.array(self.model.upperPositionLimit)
 
+    @property
+    def base_from_world(self) -> pin.SE3:
+        """The constant pose of the model's world (``base_link``) in the ``base`` frame."""
+        return self._world_to_base
+
+    def checked(self, q: np.ndarray) -> np.ndarray:
+        """``q`` as a float array, refused unless it has shape (nq,) and finite entries."""
+        return self._checked(q)
+
     def _checked(self, q: np.ndarray) -> np.ndarray:
         q = np.asarray(q, dtype=float)
         if q.shape != (self.nq,):
