@@ -103,11 +103,11 @@ def bench_control(
         original = sf.solve
 
         def capture(
-            u_nom: np.ndarray, P: np.ndarray, rows: Any,
+            u_nom: np.ndarray, P: np.ndarray, rows: Any, geometry: Any = (),
             _orig: Any = original, _store: dict[str, Any] = captured, _sf: SafetyFilter = sf,
         ) -> FilterResult:
             _store["args"] = (u_nom.copy(), P.copy(), list(rows))
-            result = _orig(u_nom, P, rows)
+            result = _orig(u_nom, P, rows, geometry)
             _store["qp"] = _sf.last_qp()
             return result
 

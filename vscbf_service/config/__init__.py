@@ -25,6 +25,8 @@ from vscbf_service.config.schema import (
     TaskConfig,
     Vector,
     VscbfConfig,
+    WorkcellConfig,
+    WorkcellObstacleConfig,
     WorkspaceConfig,
     gain_matrix,
 )
@@ -50,6 +52,8 @@ __all__ = [
     "TelemetryConfig",
     "Vector",
     "VscbfConfig",
+    "WorkcellConfig",
+    "WorkcellObstacleConfig",
     "WorkspaceConfig",
     "config_dir",
     "config_from_mapping",

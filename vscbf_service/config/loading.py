@@ -139,6 +139,12 @@ def _convert(hint: Any, f: dataclasses.Field[Any], value: Any, key: str, ctx: Lo
         if not isinstance(value, str):
             raise ctx.error(key, f"must be a string, got {type(value).__name__} {value!r}")
         return value
+    args = typing.get_args(hint)
+    table_list = typing.get_origin(hint) is tuple and len(args) == 2 and args[1] is Ellipsis
+    if table_list and dataclasses.is_dataclass(args[0]):  # an array of tables, [[key]]
+        if not isinstance(value, list):
+            raise ctx.error(key, f"must be an array of tables ([[{key}]]), got {type(value).__name__}")
+        return tuple(_build(typing.cast(type, args[0]), v, f"{key}[{i}]", ctx) for i, v in enumerate(value))
     if hint == Interval:
         return _interval(value, key, ctx)
     if hint == Intervals:
@@ -157,9 +163,10 @@ def _convert(hint: Any, f: dataclasses.Field[Any], value: Any, key: str, ctx: Lo
             raise ctx.error(key, f"must be a list of strings, got {value!r}")
         return tuple(value)
     if hint == Vector:
-        n = f.metadata["length"]
-        if not isinstance(value, list) or len(value) != n:
-            raise ctx.error(key, f"must be a list of {n} numbers, got {value!r}")
+        n = f.metadata.get("length")
+        if not isinstance(value, list) or (n is not None and len(value) != n):
+            count = "numbers" if n is None else f"{n} numbers"
+            raise ctx.error(key, f"must be a list of {count}, got {value!r}")
         return tuple(_number(v, f"{key}[{i}]", ctx) for i, v in enumerate(value))
     raise TypeError(f"config field {key} has an unsupported annotation {hint!r}")  # pragma: no cover
 

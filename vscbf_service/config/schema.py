@@ -243,6 +243,16 @@ class FilterConfig:
     #: iteration cap (OSQP: an iterate that reaches it is checked and scaled like any other;
     #: DAQP: reaching it fails closed)
     max_iter: int = 500
+    #: the h_geo rows on the robot's own geometry (control.robot_geometry) against the
+    #: workcell's and the remembered obstacles: h_geo = d(q) − geometry_margin_m [m]
+    geometry: bool = True
+    geometry_margin_m: float = 0.01
+    #: a robot-obstacle pair gets a row while its distance is under this [m]
+    geometry_activation_m: float = 0.1
+    #: α(h_geo) = geometry_gamma_per_s * h_geo [1/s]
+    geometry_gamma_per_s: float = 3.0
+    #: h_geo rows kept in the QP (more pairs within the activation distance fail closed)
+    max_geometry_rows: int = 16
 
     def _validate(self, ctx: LoadContext, key: str) -> None:
         for name in ("lambda_m_per_px2", "d_s_m", "gamma_per_s", "slack_weight", "eps_abs", "eps_rel"):
@@ -252,6 +262,17 @@ class FilterConfig:
             raise ctx.error(f"{key}.max_obstacles", f"must be in [1, 16], got {self.max_obstacles}")
         if self.max_iter < 10:
             raise ctx.error(f"{key}.max_iter", f"must be >= 10, got {self.max_iter}")
+        if self.geometry_margin_m < 0:
+            raise ctx.error(f"{key}.geometry_margin_m", f"must be >= 0, got {self.geometry_margin_m}")
+        if self.geometry_gamma_per_s <= 0:
+            raise ctx.error(f"{key}.geometry_gamma_per_s", f"must be > 0, got {self.geometry_gamma_per_s}")
+        if self.geometry_activation_m <= self.geometry_margin_m:
+            raise ctx.error(
+                f"{key}.geometry_activation_m",
+                f"must be > geometry_margin_m ({self.geometry_margin_m}), got {self.geometry_activation_m}",
+            )
+        if not 1 <= self.max_geometry_rows <= 64:
+            raise ctx.error(f"{key}.max_geometry_rows", f"must be in [1, 64], got {self.max_geometry_rows}")
 
 
 @dataclass(frozen=True)
@@ -488,6 +509,54 @@ class ServiceConfig:
             )
 
 
+_WORKCELL_SIZES = {"plane": 0, "box": 3, "cylinder": 2, "sphere": 1}
+_WORKCELL_SIZE_DOC = "box [x, y, z] (full sides), cylinder [radius, length], sphere [radius], plane []"
+
+
+@dataclass(frozen=True)
+class WorkcellObstacleConfig:
+    """One ``[[workcell.obstacles]]`` entry: a static obstacle in the robot's base frame.
+
+    ``xyz_m`` [m] places its centre (a plane: a point on it), ``rpy_rad`` [rad] its axes
+    (R = Rz(yaw) Ry(pitch) Rx(roll)); a cylinder's axis and a plane's normal are the local
+    +z (a plane's solid side is below it). ``size_m``: box [x, y, z] (full sides),
+    cylinder [radius, length], sphere [radius], plane [].
+    """
+
+    name: str = ""
+    shape: Literal["plane", "box", "cylinder", "sphere"] = "box"
+    size_m: Vector = field(default=(), metadata={"doc": _WORKCELL_SIZE_DOC})
+    xyz_m: Vector = _vec(3, (0.0, 0.0, 0.0))
+    rpy_rad: Vector = _vec(3, (0.0, 0.0, 0.0))
+
+    def _validate(self, ctx: LoadContext, key: str) -> None:
+        if not self.name:
+            raise ctx.error(f"{key}.name", "every workcell obstacle needs a name")
+        n = _WORKCELL_SIZES[self.shape]
+        if len(self.size_m) != n:
+            raise ctx.error(
+                f"{key}.size_m",
+                f"a {self.shape} needs {n} sizes ({_WORKCELL_SIZE_DOC}), got {list(self.size_m)}",
+            )
+        for i, v in enumerate(self.size_m):
+            if v <= 0:
+                raise ctx.error(f"{key}.size_m[{i}]", f"must be > 0, got {v}")
+
+
+@dataclass(frozen=True)
+class WorkcellConfig:
+    """The ``[workcell]`` section: the cell's fixed obstacles, checked against the robot's geometry."""
+
+    obstacles: tuple[WorkcellObstacleConfig, ...] = ()
+
+    def _validate(self, ctx: LoadContext, key: str) -> None:
+        seen: set[str] = set()
+        for i, o in enumerate(self.obstacles):
+            if o.name in seen:
+                raise ctx.error(f"{key}.obstacles[{i}].name", f"{o.name!r} is declared twice")
+            seen.add(o.name)
+
+
 @dataclass(frozen=True)
 class VscbfConfig:
     """The root of a vscbf configuration file."""
@@ -503,3 +572,4 @@ class VscbfConfig:
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
     service: ServiceConfig = field(default_factory=ServiceConfig)
+    workcell: WorkcellConfig = field(default_factory=WorkcellConfig)

@@ -7,7 +7,7 @@ The service loop, the demos and the benchmarks all drive it through
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -16,6 +16,7 @@ from vscbf_service.config import VscbfConfig, gain_matrix
 from vscbf_service.control import camera_model as cm
 from vscbf_service.control.cbf import ObstacleMeasurement
 from vscbf_service.control.controller import limit_speed, servo_term
+from vscbf_service.control.distances import Obstacle, RobotDistances
 from vscbf_service.control.estimator import (
     AdaptiveEstimator,
     EstimatorStatus,
@@ -24,8 +25,15 @@ from vscbf_service.control.estimator import (
 )
 from vscbf_service.control.intervals import IntervalArray
 from vscbf_service.control.kinematics import FlangeState, UR3Kinematics
-from vscbf_service.control.safety_filter import ConstraintReport, FilterResult, ObstacleRow, SafetyFilter
-from vscbf_service.errors import MeasurementError
+from vscbf_service.control.robot_geometry import RobotShape, camera_mount_margin_m, robot_shapes
+from vscbf_service.control.safety_filter import (
+    ConstraintReport,
+    FilterResult,
+    GeometryRow,
+    ObstacleRow,
+    SafetyFilter,
+)
+from vscbf_service.errors import KinematicsError, MeasurementError
 
 
 class PointMeasurement(NamedTuple):
@@ -58,6 +66,8 @@ class ControlStep(NamedTuple):
     slack: float
     target: EstimatorStatus | None
     obstacles: Mapping[str, EstimatorStatus]
+    #: the h_geo rows of the robot-obstacle pairs within filter.geometry_activation_m
+    geometry: tuple[ConstraintReport, ...] = ()
 
     @property
     def h(self) -> dict[str, float]:
@@ -82,6 +92,15 @@ class ControlCore:
         self.K = gain_matrix(cfg.estimator.K)
         self.gamma = gamma_diagonal(cfg.estimator.gamma, self.box, cfg.estimator.scaling)
         self.filter = SafetyFilter(cfg.filter, self.box, self.limits, self.y_xi, self.kin.nq)
+        # The robot's geometry: the camera housing at the nominal mounting, grown to hold it
+        # at every mounting in Assumption 1's box.
+        mount, bounds = cam.nominal, cam.bounds
+        grow = camera_mount_margin_m(mount.mount_xyz_m, mount.mount_rpy_rad, bounds.mount_xyz_m,
+                                     bounds.mount_rpy_rad)
+        self.robot_shapes: tuple[RobotShape, ...] = robot_shapes(
+            mount.mount_xyz_m, mount.mount_rpy_rad, camera_grow_m=grow)
+        self.distances = RobotDistances(self.robot_shapes, self.kin) if cfg.filter.geometry else None
+        self.workcell: tuple[Obstacle, ...] = tuple(Obstacle.from_config(o) for o in cfg.workcell.obstacles)
         self.target: AdaptiveEstimator | None = None
         self.obstacles: dict[str, AdaptiveEstimator] = {}
         self._qdot_applied = np.zeros(self.kin.nq)
@@ -147,12 +166,14 @@ class ControlCore:
         y_d_px: np.ndarray | None = None,
         u_reference: np.ndarray | None = None,
         phase: str = "servo",
+        remembered: Sequence[Obstacle] = (),
     ) -> ControlStep:
         """Run one cycle at joint angles ``q`` [rad], ``dt_s`` after the previous one.
 
         With ``y_d_px`` the nominal command is (27a); with ``u_reference`` instead it is
         that velocity (excitation motions); with neither it is zero. Bad measurements
-        raise :class:`MeasurementError` before any estimator changes.
+        raise :class:`MeasurementError` before any estimator changes. ``remembered``
+        obstacles (base-frame boxes, inflated) and the workcell's get h_geo rows.
         """
         # Validate everything first: a refused cycle changes no state.
         if target is not None:
@@ -211,15 +232,31 @@ class ControlCore:
         else:
             u_nom = np.zeros(self.kin.nq)
 
-        result: FilterResult = self.filter.solve(u_nom, P, rows)
+        result: FilterResult
+        try:
+            geometry = self.geometry_rows(q, remembered)
+        except KinematicsError as error:  # fail closed: no command without the rows
+            result = self.filter.fail_closed(u_nom, f"robot geometry: {error}")
+        else:
+            result = self.filter.solve(u_nom, P, rows, geometry)
         self._qdot_applied = result.u.copy()
         return ControlStep(
             u=result.u, u_nom=u_nom, ok=result.ok, reason=result.reason, mode=result.mode,
             phase=phase, dy_px=dy, constraints=result.constraints, solver_status=result.status,
             solve_time_s=result.solve_time_s, solver_iterations=result.iterations,
             scaled_by=result.scaled_by, slack=result.slack_total, target=target_status,
-            obstacles=obstacle_status,
+            obstacles=obstacle_status, geometry=result.geometry,
         )
+
+    def geometry_rows(self, q: np.ndarray, remembered: Sequence[Obstacle] = ()) -> list[GeometryRow]:
+        """The h_geo rows at ``q``: every robot-shape/obstacle pair within the activation distance."""
+        if self.distances is None:
+            return []
+        obstacles = (*self.workcell, *remembered)
+        if not obstacles:
+            return []
+        near = self.distances.distances(q, obstacles, self.cfg.filter.geometry_activation_m)
+        return [GeometryRow(p.name, p.distance_m, p.gradient) for p in near]
 
     def command_applied(self, qdot_rad_s: np.ndarray) -> None:
         """Tell the core which velocity the robot actually applied (e.g. after a stop)."""

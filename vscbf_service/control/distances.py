@@ -26,6 +26,7 @@ import coal
 import numpy as np
 import pinocchio as pin
 
+from vscbf_service.config import WorkcellObstacleConfig
 from vscbf_service.control.camera_model import rpy_matrix
 from vscbf_service.control.kinematics import UR3Kinematics
 from vscbf_service.control.robot_geometry import RobotShape, coal_geometry
@@ -66,6 +67,16 @@ class Obstacle:
             (float(c[0]), float(c[1]), float(c[2])),
             inflate_m=inflate_m,
         )
+
+    @staticmethod
+    def from_config(cfg: WorkcellObstacleConfig) -> Obstacle:
+        """A ``[[workcell.obstacles]]`` entry (full box sides, cylinder length) as an obstacle."""
+        s = cfg.size_m
+        size = {"plane": (), "box": tuple(0.5 * x for x in s), "cylinder": (s[0], 0.5 * s[1]),
+                "sphere": tuple(s)}[cfg.shape]
+        x, y, z = cfg.xyz_m
+        roll, pitch, yaw = cfg.rpy_rad
+        return Obstacle(cfg.name, cfg.shape, size, (x, y, z), (roll, pitch, yaw))
 
     def __post_init__(self) -> None:
         expected = _SIZES.get(self.kind)

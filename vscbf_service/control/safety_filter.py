@@ -82,6 +82,19 @@ class ObstacleRow(NamedTuple):
     box: IntervalArray | None = None
 
 
+class GeometryRow(NamedTuple):
+    """One robot-shape/obstacle pair for an h_geo row: h_geo = d − ``filter.geometry_margin_m``.
+
+    ``distance_m`` is the signed distance d(q) [m] and ``gradient`` ∂d/∂q (n,) [m/rad]
+    at the witness point (:class:`vscbf_service.control.distances.Proximity`), so that
+    ḣ_geo = gradient · u for a static obstacle.
+    """
+
+    name: str
+    distance_m: float
+    gradient: np.ndarray
+
+
 class ConstraintReport(NamedTuple):
     """One obstacle's row after the solve.
 
@@ -112,11 +125,13 @@ class FilterResult(NamedTuple):
     iterations: int
     scaled_by: float
     reason: str = ""
+    #: the h_geo rows (h = d − geometry_margin_m [m], margin = ḣ + γ_geo h [m/s])
+    geometry: tuple[ConstraintReport, ...] = ()
 
     @property
     def slack_total(self) -> float:
         """Sum of the slacks [m/s]."""
-        return float(sum(c.slack for c in self.constraints))
+        return float(sum(c.slack for c in self.constraints) + sum(c.slack for c in self.geometry))
 
 
 class SafetyFilter:
@@ -142,20 +157,28 @@ class SafetyFilter:
         self.box_width_norm = float(np.linalg.norm(box.hi - box.lo))
         self.n = n_joints
         self.m_max = cfg.max_obstacles
-        n, m = self.n, self.m_max
+        #: h_geo rows kept in the QP (0 with filter.geometry off: the paper's QP alone)
+        self.g_max = cfg.max_geometry_rows if cfg.geometry else 0
+        n, m, g = self.n, self.m_max, self.g_max
         self._iu = slice(0, n)
         self._itau = slice(n, n + _N_TAU)
-        self._islack = slice(n + _N_TAU, n + _N_TAU + m)
-        self.nx = n + _N_TAU + m
-        # Rows: box (n), τ − P u >= 0 (12), τ + P u >= 0 (12), CBF (m), slack bounds (m).
+        # slacks: the obstacle rows' (m), then the h_geo rows' (g)
+        self._islack = slice(n + _N_TAU, n + _N_TAU + m + g)
+        self._islack_cbf = slice(n + _N_TAU, n + _N_TAU + m)
+        self._islack_geo = slice(n + _N_TAU + m, n + _N_TAU + m + g)
+        self.nx = n + _N_TAU + m + g
+        # Rows: box (n), τ − P u >= 0 (12), τ + P u >= 0 (12), CBF (m), h_geo (g),
+        # slack bounds (m + g).
         self._r_box = slice(0, n)
         self._r_tau_minus = slice(n, n + _N_TAU)
         self._r_tau_plus = slice(n + _N_TAU, n + 2 * _N_TAU)
         self._r_cbf = slice(n + 2 * _N_TAU, n + 2 * _N_TAU + m)
-        self._r_slack = slice(n + 2 * _N_TAU + m, n + 2 * _N_TAU + 2 * m)
+        self._r_geo = slice(self._r_cbf.stop, self._r_cbf.stop + g)
+        self._r_slack = slice(self._r_geo.stop, self._r_geo.stop + m + g)
         self._cbf_rows = np.arange(self._r_cbf.start, self._r_cbf.stop)
+        self._geo_rows = np.arange(self._r_geo.start, self._r_geo.stop)
         self._slack_rows = np.arange(self._r_slack.start, self._r_slack.stop)
-        self.nc = n + 2 * _N_TAU + 2 * m
+        self.nc = self._r_slack.stop
 
         pattern = np.zeros((self.nc, self.nx))
         pattern[self._r_box, self._iu] = np.eye(n)
@@ -165,8 +188,10 @@ class SafetyFilter:
         pattern[self._r_tau_plus, self._itau] = np.eye(_N_TAU)
         pattern[self._r_cbf, self._iu] = 1.0
         pattern[self._r_cbf, self._itau] = 1.0
-        pattern[self._r_cbf, self._islack] = np.eye(m)
-        pattern[self._r_slack, self._islack] = np.eye(m)
+        pattern[self._r_cbf, self._islack_cbf] = np.eye(m)
+        pattern[self._r_geo, self._iu] = 1.0
+        pattern[self._r_geo, self._islack_geo] = np.eye(g)
+        pattern[self._r_slack, self._islack] = np.eye(m + g)
         A = sp.csc_matrix(pattern)
         A.sort_indices()
         # Gather map: A.data[k] = dense[rows[k], cols[k]].
@@ -176,8 +201,9 @@ class SafetyFilter:
         self._A_dense[self._r_box, self._iu] = np.eye(n)
         self._A_dense[self._r_tau_minus, self._itau] = np.eye(_N_TAU)
         self._A_dense[self._r_tau_plus, self._itau] = np.eye(_N_TAU)
-        self._A_dense[self._r_cbf, self._islack] = np.eye(m)
-        self._A_dense[self._r_slack, self._islack] = np.eye(m)
+        self._A_dense[self._r_cbf, self._islack_cbf] = np.eye(m)
+        self._A_dense[self._r_geo, self._islack_geo] = np.eye(g)
+        self._A_dense[self._r_slack, self._islack] = np.eye(m + g)
 
         # The objective. τ costs (ε/2)‖τ‖², which makes τ = |P u| at the optimum (with a
         # cost of zero the τ directions are degenerate and ADMM crawls along them), and the
@@ -194,7 +220,7 @@ class SafetyFilter:
         self._P_dense = np.zeros((self.nx, self.nx))
         self._P_dense[self._iu, self._iu] = 2.0 * np.eye(n)
         self._P_dense[self._itau, self._itau] = np.eye(_N_TAU)
-        self._P_dense[self._islack, self._islack] = 2.0 * np.eye(m)
+        self._P_dense[self._islack, self._islack] = 2.0 * np.eye(m + g)
         self._p_diag_idx = np.arange(self.nx)
         P_csc.data = self._P_dense[self._p_gather]
         self._two_eye = 2.0 * np.eye(n)
@@ -383,8 +409,18 @@ class SafetyFilter:
             mode_rhs = -gamma * h
         return h, exact_lin, beta, mode_lin, mode_rhs
 
-    def solve(self, u_nom: np.ndarray, P: np.ndarray, rows: Sequence[ObstacleRow]) -> FilterResult:
-        """Filter û [rad/s] at the motion regressor P(q) with the visible obstacles."""
+    def solve(
+        self,
+        u_nom: np.ndarray,
+        P: np.ndarray,
+        rows: Sequence[ObstacleRow],
+        geometry: Sequence[GeometryRow] = (),
+    ) -> FilterResult:
+        """Filter û [rad/s] at the motion regressor P(q) with the visible obstacles.
+
+        ``geometry`` holds the robot-shape/obstacle pairs within the activation distance:
+        each gives the row ḣ_geo = ∇d · u >= −γ_geo h_geo in the same QP.
+        """
         t0 = time.perf_counter()
         u_nom = np.asarray(u_nom, dtype=float)
         if u_nom.shape != (self.n,) or not np.isfinite(u_nom).all() or not np.isfinite(P).all():
@@ -395,13 +431,28 @@ class SafetyFilter:
                 u_nom, (), t0,
                 f"{k} obstacles visible but the filter has rows for {self.m_max} (filter.max_obstacles)",
             )
+        kg = len(geometry)
+        if kg > self.g_max:
+            where = "filter.max_geometry_rows" if self.cfg.geometry else "filter.geometry is off"
+            return self._fail(
+                u_nom, (), t0,
+                f"{kg} robot-obstacle pairs within filter.geometry_activation_m but the filter has"
+                f" rows for {self.g_max} ({where})",
+            )
+        h_geo, lin_geo = self.geometry_data(geometry)
+        if not (np.isfinite(h_geo).all() and np.isfinite(lin_geo).all()):
+            bad = [r.name for r, hi, li in zip(geometry, h_geo, lin_geo, strict=True)
+                   if not (np.isfinite(hi) and np.isfinite(li).all())]
+            return self._fail(u_nom, (), t0, "non-finite distance or gradient on " + ", ".join(bad))
+        gamma_geo = self.cfg.geometry_gamma_per_s
         h, exact_lin, beta, mode_lin, mode_rhs = self.constraint_data(P, rows)
         P12 = P[:_N_TAU]
         lim = self.limits
         if self.mode == "off":
             u = np.minimum(np.maximum(u_nom, -lim), lim)
+            geo = self._geometry_reports(geometry, h_geo, lin_geo @ u + gamma_geo * h_geo, np.zeros(kg))
             return self._report(u, u_nom, rows, h, self._exact_margins(u, h, exact_lin, beta, P12),
-                                mode_rhs, np.zeros(k), t0, "off", 0, 1.0)
+                                mode_rhs, np.zeros(k), t0, "off", 0, 1.0, geo)
 
         # Fill the per-cycle entries of A, l, u, q, P.
         A, lower, upper = self._A_dense, self._l, self._u
@@ -434,7 +485,22 @@ class SafetyFilter:
         A[self._r_cbf, itau] = 0.0
         lower[self._r_cbf] = -_INF
         upper[self._r_slack] = 0.0
-        A[self._cbf_rows, self._p_diag_idx[self._islack]] = 1.0
+        A[self._cbf_rows, self._p_diag_idx[self._islack_cbf]] = 1.0
+        # h_geo rows: linear in u, with a slack like the obstacle rows' when u = 0 misses them
+        geo_rows = self._geo_rows
+        A[geo_rows, iu] = 0.0
+        lower[geo_rows] = -_INF
+        A[geo_rows, self._p_diag_idx[self._islack_geo]] = 1.0
+        if kg:
+            bound_geo = -gamma_geo * h_geo
+            A[geo_rows[:kg], iu] = lin_geo
+            lower[geo_rows[:kg]] = bound_geo
+            needs_geo = bound_geo > 0.0
+            if needs_geo.any():
+                sigma = self._slack_sigma
+                idx = np.flatnonzero(needs_geo)
+                upper[slack_rows[self.m_max + idx]] = bound_geo[needs_geo] / sigma
+                A[geo_rows[idx], self._islack_geo.start + idx] = sigma
         if k:
             bound = mode_rhs
             lin = mode_lin
@@ -486,26 +552,60 @@ class SafetyFilter:
         # than now") while h_i < 0. g_i is concave with g_i(0) = γh_i >= f_i, so
         # g_i(s u) >= s g_i(u) + (1 − s) γh_i >= f_i for s <= (γh_i − f_i) / (γh_i − g_i(u)):
         # a missed row scales u towards 0 by the largest such s.
+        # The h_geo rows are linear, g(u) = ∇d · u + γ_geo h_geo, and certified the same way
+        # in every mode that filters.
         scaled_by = 1.0
         g = self._exact_margins(u, h, exact_lin, beta, P12)
-        if self.mode == "exact":
-            g0 = self.cfg.gamma_per_s * h
-            floor = np.minimum(0.0, g0)
-            missed = g < floor - _CHECK_TOL
-            if missed.any():
-                s_max = (g0[missed] - floor[missed]) / (g0[missed] - g[missed])
-                scaled_by = min(1.0, max(0.0, float(s_max.min())))
-                u = u * scaled_by
-                g = self._exact_margins(u, h, exact_lin, beta, P12)
-                if (g < floor - 1e-7).any():  # cannot happen; fail closed if it does
-                    return self._fail(u_nom, rows, t0, "exact row missed after scaling", h=h)
-        margins = g if self.mode == "exact" else mode_lin @ u - mode_rhs
+        g_geo = lin_geo @ u + gamma_geo * h_geo
+        g0_geo = gamma_geo * h_geo
+        floor_geo = np.minimum(0.0, g0_geo)
+        g0 = self.cfg.gamma_per_s * h
+        floor = np.minimum(0.0, g0)
+        exact = self.mode == "exact"
+        missed = g < floor - _CHECK_TOL if exact else np.zeros(k, dtype=bool)
+        missed_geo = g_geo < floor_geo - _CHECK_TOL
+        if missed.any() or missed_geo.any():
+            s_max = np.concatenate([
+                (g0[missed] - floor[missed]) / (g0[missed] - g[missed]),
+                (g0_geo[missed_geo] - floor_geo[missed_geo]) / (g0_geo[missed_geo] - g_geo[missed_geo]),
+            ])
+            scaled_by = min(1.0, max(0.0, float(s_max.min())))
+            u = u * scaled_by
+            g = self._exact_margins(u, h, exact_lin, beta, P12)
+            g_geo = lin_geo @ u + gamma_geo * h_geo
+            # cannot happen; fail closed if it does
+            if (exact and (g < floor - 1e-7).any()) or (g_geo < floor_geo - 1e-7).any():
+                return self._fail(u_nom, rows, t0, "exact or h_geo row missed after scaling", h=h)
+        margins = g if exact else mode_lin @ u - mode_rhs
         # The slack reported is the shortfall of the returned u against the mode's row (the
         # QP's slack variable is only as accurate as the solver's iterate).
         # A shortfall within the certification's tolerance is rounding, not slack.
         slack = np.where(margins < -_CHECK_TOL, -margins, 0.0)
+        geo = self._geometry_reports(geometry, h_geo, g_geo, np.where(g_geo < -_CHECK_TOL, -g_geo, 0.0))
         return self._report(u, u_nom, rows, h, margins, mode_rhs, slack, t0, status, iterations,
-                            scaled_by)
+                            scaled_by, geo)
+
+    def geometry_data(self, geometry: Sequence[GeometryRow]) -> tuple[np.ndarray, np.ndarray]:
+        """h_geo = d − ``filter.geometry_margin_m`` [m] and ∇d (kg x n) of the h_geo rows."""
+        kg = len(geometry)
+        h_geo = np.array([r.distance_m for r in geometry], dtype=float) - self.cfg.geometry_margin_m
+        lin = np.full((kg, self.n), np.nan)
+        for i, r in enumerate(geometry):
+            grad = np.asarray(r.gradient, dtype=float)
+            if grad.shape == (self.n,):
+                lin[i] = grad
+        return h_geo.reshape(kg), lin
+
+    def _geometry_reports(
+        self, geometry: Sequence[GeometryRow], h_geo: np.ndarray, margins: np.ndarray, slack: np.ndarray
+    ) -> tuple[ConstraintReport, ...]:
+        gamma_geo = self.cfg.geometry_gamma_per_s
+        filtering = self.mode != "off"
+        return tuple(
+            ConstraintReport(r.name, float(hi), float(mi), bool(filtering and mi <= 10.0 * self.cfg.eps_abs),
+                             float(si), float(-gamma_geo * hi))
+            for r, hi, mi, si in zip(geometry, h_geo, margins, slack, strict=True)
+        )
 
     # ---------------------------------------------------------------------------------
 
@@ -528,6 +628,7 @@ class SafetyFilter:
         status: str,
         iterations: int,
         scaled_by: float,
+        geometry: tuple[ConstraintReport, ...] = (),
     ) -> FilterResult:
         # A row is active when it binds within the solver's tolerance.
         tol = 10.0 * (self.cfg.eps_abs + self.cfg.eps_rel * np.abs(mode_rhs))
@@ -542,10 +643,16 @@ class SafetyFilter:
         reason = ""
         if k_neg := [r.name for r, hi in zip(rows, h.tolist(), strict=True) if hi < 0]:
             reason = "h < 0 on " + ", ".join(k_neg)
-        if (slack > 1e-9).any():
+        if g_neg := [c.name for c in geometry if c.h < 0]:
+            reason = (reason + "; " if reason else "") + "h_geo < 0 on " + ", ".join(g_neg)
+        if (slack > 1e-9).any() or any(c.slack > 1e-9 for c in geometry):
             reason = (reason + "; " if reason else "") + "slack used"
         return FilterResult(u, u_nom, self.mode, status, True, reports, time.perf_counter() - t0,
-                            iterations, scaled_by, reason)
+                            iterations, scaled_by, reason, geometry)
+
+    def fail_closed(self, u_nom: np.ndarray, reason: str) -> FilterResult:
+        """Zero velocity with the reason, for a cycle whose rows could not be formed."""
+        return self._fail(np.asarray(u_nom, dtype=float), (), time.perf_counter(), reason)
 
     def _fail(
         self,
