@@ -246,7 +246,7 @@ class FilterConfig:
     #: the h_geo rows on the robot's own geometry (control.robot_geometry) against the
     #: workcell's and the remembered obstacles: h_geo = d(q) − geometry_margin_m [m]
     geometry: bool = True
-    geometry_margin_m: float = 0.01
+    geometry_margin_m: float = 0.005
     #: a robot-obstacle pair gets a row while its distance is under this [m]
     geometry_activation_m: float = 0.1
     #: α(h_geo) = geometry_gamma_per_s * h_geo [1/s]

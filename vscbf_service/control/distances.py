@@ -72,8 +72,11 @@ class Obstacle:
     def from_config(cfg: WorkcellObstacleConfig) -> Obstacle:
         """A ``[[workcell.obstacles]]`` entry (full box sides, cylinder length) as an obstacle."""
         s = cfg.size_m
-        size = {"plane": (), "box": tuple(0.5 * x for x in s), "cylinder": (s[0], 0.5 * s[1]),
-                "sphere": tuple(s)}[cfg.shape]
+        size: tuple[float, ...] = tuple(s)  # a sphere's radius; a plane's ()
+        if cfg.shape == "box":
+            size = tuple(0.5 * x for x in s)
+        elif cfg.shape == "cylinder" and len(s) == 2:
+            size = (s[0], 0.5 * s[1])
         x, y, z = cfg.xyz_m
         roll, pitch, yaw = cfg.rpy_rad
         return Obstacle(cfg.name, cfg.shape, size, (x, y, z), (roll, pitch, yaw))
