@@ -54,7 +54,9 @@ class Obstacle:
     inflate_m: float = 0.0
 
     @staticmethod
-    def from_box(name: str, lo: Sequence[float], hi: Sequence[float], inflate_m: float = 0.0) -> Obstacle:
+    def from_box(
+        name: str, lo: Sequence[float] | np.ndarray, hi: Sequence[float] | np.ndarray, inflate_m: float = 0.0
+    ) -> Obstacle:
         """An axis-aligned box [lo, hi] (base frame) [m], grown by ``inflate_m``."""
         lo_a, hi_a = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
         if lo_a.shape != (3,) or hi_a.shape != (3,) or not (hi_a >= lo_a).all():
