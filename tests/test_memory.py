@@ -114,3 +114,58 @@ def test_sighting_boxes_of_a_fixed_point_hold_it_and_narrow_from_new_poses():
         widths.append(float(np.prod(r.width_m)))
     assert all(b <= a for a, b in itertools.pairwise(widths))  # never grows
     assert widths[-1] < 0.95 * widths[0]  # and new poses narrow it (measured: to 86 % here)
+
+
+def test_the_core_remembers_sighted_obstacles_and_keeps_their_rows_out_of_view():
+    import dataclasses
+
+    from sim.kinematic import PointObstacle, default_scenario, measure
+    from vscbf_service.control.core import ControlCore
+
+    base = load_config()
+    cfg = dataclasses.replace(base, workspace=dataclasses.replace(base.workspace, remember_obstacles=True))
+    core = ControlCore(cfg)
+    sc = default_scenario(cfg, 0, with_obstacles=False)
+    # two obstacles in view at the start, 0.25 m and 0.3 m in front of the (true) camera
+    flange = core.kin.state(sc.q0)
+    R_c, t_c = sc.camera.extrinsic
+    points = []
+    for pixel, depth in (((250.0, 300.0), 0.25), ((420.0, 200.0), 0.3)):
+        ray = np.linalg.solve(sc.camera.K, np.array([*pixel, 1.0])) * depth
+        points.append(flange.R @ (R_c.T @ (ray - t_c)) + flange.xi)
+    sc = dataclasses.replace(sc, obstacles=tuple(PointObstacle(f"obstacle_{i}", p, 50.0)
+                                                 for i, p in enumerate(points)))
+    target, obstacles, _, _ = measure(sc, core.kin, sc.q0, core.image_size_px)
+    assert obstacles
+    step = core.step(sc.q0, 1 / 30, target, obstacles)
+    assert step.ok
+    assert sorted(e.name for e in step.memory_events if e.kind == "remembered") == sorted(obstacles)
+    for ob in sc.obstacles:
+        if ob.name in obstacles:  # the true point is in its remembered box
+            r = core.memory.get(ob.name)
+            assert (r.lo <= ob.point_m).all() and (ob.point_m <= r.hi).all()
+            assert r.lo[2] == cfg.workspace.point_box_m[2][0]  # the body reaches the floor
+            assert r.radius_m > 0
+    # out of view: still remembered, and the h_geo rows see them
+    step = core.step(sc.q0, 1 / 30, target, {})
+    assert step.memory_events == ()
+    assert len(core.memory) == len(obstacles)
+    assert {o.name for o in core.memory.obstacles()} == set(obstacles)
+    # cleared: gone
+    assert len(core.clear_memory()) == len(obstacles) and len(core.memory) == 0
+    # off (the default): nothing is remembered
+    plain = ControlCore(base)
+    plain.step(sc.q0, 1 / 30, target, obstacles)
+    assert len(plain.memory) == 0
+
+
+def test_the_radius_bound_holds_for_every_focal_length_in_the_bounds():
+    from vscbf_service.control.cbf import ObstacleMeasurement
+    from vscbf_service.control.core import ControlCore
+
+    cfg = load_config()
+    core = ControlCore(cfg)
+    meas = ObstacleMeasurement(np.array([300.0, 200.0]), 40.0, 0.3, 0.3)
+    bound = core.obstacle_radius_m(meas)
+    for f in (cfg.camera.bounds.fx_px[0], cfg.camera.bounds.fy_px[0], 615.0):
+        assert 40.0 * 0.3 / f <= bound

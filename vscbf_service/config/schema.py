@@ -178,6 +178,12 @@ class WorkspaceConfig:
     sighting_pixel_tolerance_px: float = 2.0
     sighting_depth_tolerance_m: float = 0.005
     sighting_depth_tolerance_rel: float = 0.02
+    #: remember every sighted obstacle as a base-frame box (control.memory) and give it
+    #: h_geo rows against the robot's geometry, in view or not (needs filter.geometry)
+    remember_obstacles: bool = False
+    #: a remembered obstacle stands on the workspace's floor (point_box_m's lowest z): its
+    #: box spans from there up to its tracked point
+    remembered_obstacles_reach_floor: bool = True
 
     def _validate(self, ctx: LoadContext, key: str) -> None:
         for name in ("sighting_pixel_tolerance_px", "sighting_depth_tolerance_m",

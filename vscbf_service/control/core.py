@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from vscbf_service.config import VscbfConfig, gain_matrix
+from vscbf_service.config import Intervals, VscbfConfig, gain_matrix
 from vscbf_service.control import camera_model as cm
 from vscbf_service.control.cbf import ObstacleMeasurement
 from vscbf_service.control.controller import limit_speed, servo_term
@@ -25,6 +25,7 @@ from vscbf_service.control.estimator import (
 )
 from vscbf_service.control.intervals import IntervalArray
 from vscbf_service.control.kinematics import FlangeState, UR3Kinematics
+from vscbf_service.control.memory import MemoryEvent, ObstacleMemory
 from vscbf_service.control.robot_geometry import RobotShape, camera_mount_margin_m, robot_shapes
 from vscbf_service.control.safety_filter import (
     ConstraintReport,
@@ -68,6 +69,8 @@ class ControlStep(NamedTuple):
     obstacles: Mapping[str, EstimatorStatus]
     #: the h_geo rows of the robot-obstacle pairs within filter.geometry_activation_m
     geometry: tuple[ConstraintReport, ...] = ()
+    #: what the obstacle memory did this cycle (first sightings, moved obstacles)
+    memory_events: tuple[MemoryEvent, ...] = ()
 
     @property
     def h(self) -> dict[str, float]:
@@ -101,6 +104,8 @@ class ControlCore:
             mount.mount_xyz_m, mount.mount_rpy_rad, camera_grow_m=grow)
         self.distances = RobotDistances(self.robot_shapes, self.kin) if cfg.filter.geometry else None
         self.workcell: tuple[Obstacle, ...] = tuple(Obstacle.from_config(o) for o in cfg.workcell.obstacles)
+        self.memory = ObstacleMemory()
+        self._time_s = 0.0
         self.target: AdaptiveEstimator | None = None
         self.obstacles: dict[str, AdaptiveEstimator] = {}
         self._qdot_applied = np.zeros(self.kin.nq)
@@ -132,14 +137,46 @@ class ControlCore:
         workspace box when they overlap. The box stays valid while the point is fixed in
         the base frame, as obstacles are.
         """
+        return cm.theta_box(self.cfg.camera.bounds, self.sighting_point_box(flange, meas))
+
+    def sighting_point_box(self, flange: FlangeState, meas: PointMeasurement) -> Intervals:
+        """Where a point seen now lies in ``base``, for every camera in the box [m].
+
+        The sighting's box (:func:`camera_model.sighting_point_box`), intersected with the
+        workspace box when they overlap.
+        """
         ws = self.cfg.workspace
         seen = cm.sighting_point_box(
             self.cfg.camera.bounds, flange, meas.y_px, meas.depth_m,
             pixel_tol_px=ws.sighting_pixel_tolerance_px, depth_tol_m=ws.sighting_depth_tolerance_m,
             depth_tol_rel=ws.sighting_depth_tolerance_rel,
         )
-        point_box = cm.intersect_boxes(seen, ws.point_box_m) or seen
-        return cm.theta_box(self.cfg.camera.bounds, point_box)
+        return cm.intersect_boxes(seen, ws.point_box_m) or seen
+
+    def obstacle_radius_m(self, meas: ObstacleMeasurement) -> float:
+        """A bound on an obstacle's metric radius about its tracked point [m].
+
+        Its pixel radius r at depth ᶜz spans r ᶜz / f metres; with ᶜz at most the depth's
+        upper tolerance and f at least the focal lengths' lower bound, the bound holds for
+        every camera in the box.
+        """
+        ws, b = self.cfg.workspace, self.cfg.camera.bounds
+        z_hi = meas.point_depth_m * (1.0 + ws.sighting_depth_tolerance_rel) + ws.sighting_depth_tolerance_m
+        r_px = meas.radius_px + ws.sighting_pixel_tolerance_px
+        return float(r_px * z_hi / min(b.fx_px[0], b.fy_px[0]))
+
+    def remember(self, flange: FlangeState, name: str, meas: ObstacleMeasurement) -> MemoryEvent | None:
+        """Put a sighting of obstacle ``name`` in the memory (its base-frame box and radius)."""
+        pm = PointMeasurement(np.asarray(meas.center_px, dtype=float), meas.point_depth_m)
+        box = np.array(self.sighting_point_box(flange, pm))
+        if self.cfg.workspace.remembered_obstacles_reach_floor:
+            # the obstacle stands on the workspace's floor: its body spans down to it
+            box[2, 0] = min(box[2, 0], self.point_box[2, 0])
+        return self.memory.sight(name, box, self.obstacle_radius_m(meas), self._time_s)
+
+    def clear_memory(self, name: str | None = None) -> list[MemoryEvent]:
+        """Forget one remembered obstacle or all of them (the task's end, an operator's command)."""
+        return self.memory.clear(self._time_s, name)
 
     def _estimator(
         self, name: str, flange: FlangeState, meas: PointMeasurement, box: IntervalArray | None = None
@@ -193,6 +230,7 @@ class ControlCore:
         if not (np.isfinite(dt_s) and dt_s > 0):
             raise MeasurementError(f"time step must be finite and > 0 s, got {dt_s}", what="dt")
 
+        self._time_s += dt_s
         flange = self.kin.state(q)
         P = cm.motion_regressor(flange)
         r = cm.regressor_row(flange)
@@ -221,6 +259,12 @@ class ControlCore:
                 est = self.obstacles[name] = self._estimator(name, flange, pm, box)
             obstacle_status[name] = est.update_checked(r, pm.y_px, pm.depth_m, dt_s)
             rows.append(ObstacleRow(name, m, est.theta, est.box))
+        events: list[MemoryEvent] = []
+        if self.cfg.workspace.remember_obstacles:
+            for name, m in checked.items():
+                event = self.remember(flange, name, m)
+                if event is not None:
+                    events.append(event)
 
         # Nominal command.
         if dy is not None and self.target is not None:
@@ -234,7 +278,7 @@ class ControlCore:
 
         result: FilterResult
         try:
-            geometry = self.geometry_rows(q, remembered)
+            geometry = self.geometry_rows(q, (*self.memory.obstacles(), *remembered))
         except KinematicsError as error:  # fail closed: no command without the rows
             result = self.filter.fail_closed(u_nom, f"robot geometry: {error}")
         else:
@@ -245,7 +289,7 @@ class ControlCore:
             phase=phase, dy_px=dy, constraints=result.constraints, solver_status=result.status,
             solve_time_s=result.solve_time_s, solver_iterations=result.iterations,
             scaled_by=result.scaled_by, slack=result.slack_total, target=target_status,
-            obstacles=obstacle_status, geometry=result.geometry,
+            obstacles=obstacle_status, geometry=result.geometry, memory_events=tuple(events),
         )
 
     def geometry_rows(self, q: np.ndarray, remembered: Sequence[Obstacle] = ()) -> list[GeometryRow]:

@@ -83,7 +83,7 @@ class ObstacleMemory:
         return tuple(self._boxes.values())
 
     def sight(
-        self, name: str, box_m: Sequence[Sequence[float]], radius_m: float, t_s: float
+        self, name: str, box_m: Sequence[Sequence[float]] | np.ndarray, radius_m: float, t_s: float
     ) -> MemoryEvent | None:
         """Record a sighting: ``box_m`` is three [lo, hi] intervals in ``base`` [m].
 
