@@ -155,3 +155,17 @@ def test_remembered_obstacles_get_rows_too():
     )
     rows = core.geometry_rows(q, [box])
     assert rows and all(r.name.endswith("/seen_2") for r in rows)
+
+
+def test_without_a_workcell_or_memory_the_qp_keeps_the_papers_size():
+    from vscbf_service.config import load_config
+
+    plain = ControlCore(load_config())
+    cell = _core()
+    assert plain.filter.g_max == 0 and cell.filter.g_max == cell.cfg.filter.max_geometry_rows
+    assert cell.filter.nx == plain.filter.nx + cell.filter.g_max
+    # boxes passed to such a core cannot get rows: it fails closed and says why
+    _, xi = plain.kin.flange_pose(Q_START)
+    box = Obstacle.from_box("b", xi - np.array([0.05, 0.05, 0.2]), xi - np.array([-0.05, -0.05, 0.12]))
+    step = plain.step(Q_START, DT, None, {}, u_reference=np.full(6, 0.1), remembered=[box])
+    assert not step.ok and np.all(step.u == 0) and "built without h_geo rows" in step.reason

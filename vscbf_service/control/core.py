@@ -94,7 +94,6 @@ class ControlCore:
         self.B = gain_matrix(cfg.controller.B)
         self.K = gain_matrix(cfg.estimator.K)
         self.gamma = gamma_diagonal(cfg.estimator.gamma, self.box, cfg.estimator.scaling)
-        self.filter = SafetyFilter(cfg.filter, self.box, self.limits, self.y_xi, self.kin.nq)
         # The robot's geometry: the camera housing at the nominal mounting, grown to hold it
         # at every mounting in Assumption 1's box.
         mount, bounds = cam.nominal, cam.bounds
@@ -106,6 +105,11 @@ class ControlCore:
         self.workcell: tuple[Obstacle, ...] = tuple(Obstacle.from_config(o) for o in cfg.workcell.obstacles)
         self.memory = ObstacleMemory()
         self._time_s = 0.0
+        # Without a workcell or a memory nothing gives h_geo rows (unless a caller passes
+        # boxes to step, which then fail closed): the QP keeps the paper's size.
+        geometry_sources = bool(self.workcell) or cfg.workspace.remember_obstacles
+        self.filter = SafetyFilter(cfg.filter, self.box, self.limits, self.y_xi, self.kin.nq,
+                                   geometry_rows=None if geometry_sources else 0)
         self.target: AdaptiveEstimator | None = None
         self.obstacles: dict[str, AdaptiveEstimator] = {}
         self._qdot_applied = np.zeros(self.kin.nq)

@@ -144,6 +144,7 @@ class SafetyFilter:
         speed_limits_rad_s: np.ndarray,
         y_xi_px: np.ndarray,
         n_joints: int = 6,
+        geometry_rows: int | None = None,
     ):
         self.cfg = cfg
         self.mode = cfg.mode
@@ -157,8 +158,12 @@ class SafetyFilter:
         self.box_width_norm = float(np.linalg.norm(box.hi - box.lo))
         self.n = n_joints
         self.m_max = cfg.max_obstacles
-        #: h_geo rows kept in the QP (0 with filter.geometry off: the paper's QP alone)
-        self.g_max = cfg.max_geometry_rows if cfg.geometry else 0
+        #: h_geo rows kept in the QP: ``geometry_rows``, default filter.max_geometry_rows (0 with
+        #: filter.geometry off, or when nothing can give them: the paper's QP alone)
+        if not cfg.geometry:
+            self.g_max = 0
+        else:
+            self.g_max = cfg.max_geometry_rows if geometry_rows is None else geometry_rows
         n, m, g = self.n, self.m_max, self.g_max
         self._iu = slice(0, n)
         self._itau = slice(n, n + _N_TAU)
@@ -433,7 +438,12 @@ class SafetyFilter:
             )
         kg = len(geometry)
         if kg > self.g_max:
-            where = "filter.max_geometry_rows" if self.cfg.geometry else "filter.geometry is off"
+            if not self.cfg.geometry:
+                where = "filter.geometry is off"
+            elif self.g_max == 0:
+                where = "built without h_geo rows: no workcell and workspace.remember_obstacles off"
+            else:
+                where = "filter.max_geometry_rows"
             return self._fail(
                 u_nom, (), t0,
                 f"{kg} robot-obstacle pairs within filter.geometry_activation_m but the filter has"
