@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
+from collections.abc import Sequence
 from pathlib import Path
 
 import mujoco
@@ -27,6 +28,7 @@ from sim.scene.ur3 import (
     _yaw_quat,
 )
 from vscbf_service.control.camera_model import rpy_matrix
+from vscbf_service.control.distances import Obstacle
 from vscbf_service.control.robot_geometry import (
     ARM_SHAPES,
     CAMERA_HOUSING_CENTRE_M,
@@ -42,8 +44,15 @@ from vscbf_service.errors import ConfigError
 # --------------------------------------------------------------------------- MJCF
 
 
-def build_mjcf(scene: SceneSpec, *, texture_dir: Path | None = None) -> str:
-    """Build the scene's MJCF as text (meshes and textures referenced by absolute path)."""
+def build_mjcf(
+    scene: SceneSpec, *, texture_dir: Path | None = None, workcell: Sequence[Obstacle] = ()
+) -> str:
+    """Build the scene's MJCF as text (meshes and textures referenced by absolute path).
+
+    ``workcell``: the configuration's static obstacles (``[[workcell.obstacles]]``), drawn
+    and colliding as ``workcell_<name>``; one named like a geom of the scene (the table)
+    is the scene's own and is not drawn twice.
+    """
     root = ET.Element("mujoco", model=f"vscbf_{scene.name}")
     ET.SubElement(root, "compiler", angle="radian", autolimits="true", meshdir=str(_mesh_dir()))
     ET.SubElement(root, "option", timestep="0.002", integrator="implicitfast", cone="elliptic", impratio="10")
@@ -145,6 +154,10 @@ def build_mjcf(scene: SceneSpec, *, texture_dir: Path | None = None) -> str:
     _add_place(world, scene)
     for obstacle in scene.obstacles:
         _add_obstacle(world, obstacle, tb.top_z_m)
+    taken = {g.get("name") for g in world.iter("geom")}
+    for item in workcell:
+        if item.name not in taken:
+            _add_workcell_obstacle(world, item)
     _add_actuators(root)
     ET.indent(root)
     return ET.tostring(root, encoding="unicode")
@@ -366,6 +379,22 @@ def _add_obstacle(world: ET.Element, o: ObstacleSpec, table_z: float) -> None:
     _add_marker_plate(body, o.marker, h, o.name)
 
 
+def _add_workcell_obstacle(world: ET.Element, o: Obstacle) -> None:
+    # MuJoCo's plane collides as a half-space (solid below its +z), as coal's does; drawn 2 x 2 m
+    size = (1.0, 1.0, 0.05) if o.kind == "plane" else o.size
+    _geom(
+        world,
+        "collision",
+        name=f"workcell_{o.name}",
+        type=o.kind,
+        size=_fmt(size),
+        pos=_fmt(o.xyz),
+        quat=_rpy_quat(o.rpy),
+        rgba="0.55 0.55 0.6 1",
+        group="1",
+    )
+
+
 def _add_actuators(root: ET.Element) -> None:
     act = ET.SubElement(root, "actuator")
     for i, (joint, (lo, hi)) in enumerate(zip(ARM_JOINTS, _JOINT_LIMITS_RAD, strict=True)):
@@ -391,9 +420,9 @@ def _add_actuators(root: ET.Element) -> None:
         )
 
 
-def build_model(scene: SceneSpec) -> mujoco.MjModel:
-    """Compile the scene's MuJoCo model."""
+def build_model(scene: SceneSpec, workcell: Sequence[Obstacle] = ()) -> mujoco.MjModel:
+    """Compile the scene's MuJoCo model (with the configuration's workcell obstacles, if given)."""
     try:
-        return mujoco.MjModel.from_xml_string(build_mjcf(scene))
+        return mujoco.MjModel.from_xml_string(build_mjcf(scene, workcell=workcell))
     except ValueError as error:
         raise ConfigError(f"MuJoCo refused the scene's model: {error}", file=scene.file) from error
