@@ -169,3 +169,22 @@ def test_without_a_workcell_or_memory_the_qp_keeps_the_papers_size():
     box = Obstacle.from_box("b", xi - np.array([0.05, 0.05, 0.2]), xi - np.array([-0.05, -0.05, 0.12]))
     step = plain.step(Q_START, DT, None, {}, u_reference=np.full(6, 0.1), remembered=[box])
     assert not step.ok and np.all(step.u == 0) and "built without h_geo rows" in step.reason
+
+
+def test_the_rows_and_the_clearance_are_in_the_state_message():
+    from vscbf_service.telemetry.messages import STATE_FIELDS, state_message, strict_jsonable
+
+    core = _core()
+    _placed_under_the_gripper(core, Q_START, 0.03)
+    step = core.step(Q_START, DT, None, {}, u_reference=np.zeros(6))
+    msg = state_message(step, t_s=1.0, task_state="servo", q=Q_START, y=None, y_d=None, loop_latency_s=0.01)
+    assert set(msg) == set(STATE_FIELDS)
+    strict_jsonable(msg)
+    assert len(msg["geometry"]) == len(step.geometry) >= 3
+    closest = min(r.distance_m for r in core.geometry_rows(Q_START))
+    assert msg["clearance_m"] == pytest.approx(closest)
+    assert min(g["h_m"] for g in msg["geometry"]) == pytest.approx(closest - MARGIN)
+    core.workcell = ()
+    far = core.step(Q_START, DT, None, {}, u_reference=np.zeros(6))
+    msg = state_message(far, t_s=1.0, task_state="servo", q=Q_START, y=None, y_d=None, loop_latency_s=0.01)
+    assert msg["geometry"] == [] and msg["clearance_m"] is None

@@ -7,6 +7,7 @@ The service loop, the demos and the benchmarks all drive it through
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
@@ -71,6 +72,9 @@ class ControlStep(NamedTuple):
     geometry: tuple[ConstraintReport, ...] = ()
     #: what the obstacle memory did this cycle (first sightings, moved obstacles)
     memory_events: tuple[MemoryEvent, ...] = ()
+    #: the closest robot-obstacle distance among the h_geo rows' pairs [m] (inf: none is
+    #: within filter.geometry_activation_m)
+    clearance_m: float = math.inf
 
     @property
     def h(self) -> dict[str, float]:
@@ -281,6 +285,7 @@ class ControlCore:
             u_nom = np.zeros(self.kin.nq)
 
         result: FilterResult
+        geometry: list[GeometryRow] = []
         try:
             geometry = self.geometry_rows(q, (*self.memory.obstacles(), *remembered))
         except KinematicsError as error:  # fail closed: no command without the rows
@@ -294,6 +299,7 @@ class ControlCore:
             solve_time_s=result.solve_time_s, solver_iterations=result.iterations,
             scaled_by=result.scaled_by, slack=result.slack_total, target=target_status,
             obstacles=obstacle_status, geometry=result.geometry, memory_events=tuple(events),
+            clearance_m=min((g.distance_m for g in geometry), default=math.inf),
         )
 
     def geometry_rows(self, q: np.ndarray, remembered: Sequence[Obstacle] = ()) -> list[GeometryRow]:

@@ -23,6 +23,7 @@ import numpy as np
 if TYPE_CHECKING:
     from vscbf_service.control.core import ControlStep
     from vscbf_service.control.estimator import EstimatorStatus
+    from vscbf_service.control.safety_filter import ConstraintReport
 
 __all__ = [
     "COMMAND_FIELDS",
@@ -81,6 +82,10 @@ STATE_FIELDS: Mapping[str, str] = {
     "loop_latency_s": "time from the camera frame to the command [s]",
     "target": "the target estimator (see the estimator fields), or null",
     "obstacles": "the obstacle estimators by name (see the estimator fields)",
+    "geometry": "one object per robot-shape/obstacle pair within filter.geometry_activation_m"
+    " (the constraint fields; name '<robot shape>/<obstacle>', h_m = distance - geometry_margin_m)",
+    "clearance_m": "the closest robot-obstacle distance among those pairs [m], or null when none"
+    " is within the activation distance",
 }
 
 #: ``constraints[i]`` of ``vscbf.state/1``.
@@ -220,8 +225,9 @@ def state_message(
     ``t_s``: service time [s]; ``q``: joint angles [rad]; ``y``, ``y_d``: target and
     desired pixels [px] (None when absent); ``loop_latency_s``: frame to command [s].
     """
-    constraints = [
-        {
+
+    def row(c: ConstraintReport) -> dict[str, Any]:
+        return {
             "name": c.name,
             "h_m": finite_or_none(c.h),
             "margin_m_s": finite_or_none(c.margin),
@@ -229,8 +235,8 @@ def state_message(
             "slack_m_s": finite_or_none(c.slack),
             "bound_m_s": finite_or_none(c.bound),
         }
-        for c in step.constraints
-    ]
+
+    constraints = [row(c) for c in step.constraints]
     return {
         "schema": SCHEMA_STATE,
         "seq": int(seq),
@@ -258,6 +264,8 @@ def state_message(
         "loop_latency_s": finite_or_none(loop_latency_s),
         "target": _estimator(step.target),
         "obstacles": {str(name): _estimator(s) for name, s in step.obstacles.items()},
+        "geometry": [row(c) for c in step.geometry],
+        "clearance_m": finite_or_none(step.clearance_m),
     }
 
 
