@@ -8,6 +8,7 @@ recovers or exits as its module docstring documents.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -447,3 +448,21 @@ def test_a_killed_service_loses_at_most_the_last_second_of_its_run_record(tmp_pa
     assert rec.t_s.size > 30
     killed_t_s = started_t_s + (killed_wall - started_wall)  # the kill, in service time
     assert rec.t_s[-1] >= killed_t_s - 1.0, (rec.t_s[-1], killed_t_s)
+
+
+def test_the_obstacle_memory_publishes_its_events(harness):
+    core = harness.service.core
+    core.cfg = dataclasses.replace(core.cfg, workspace=dataclasses.replace(core.cfg.workspace,
+                                                                           remember_obstacles=True))
+    h = harness.start()
+
+    def remembered() -> list[Any]:
+        return [kw for k, _m, kw in list(h.telemetry.events) if k == "obstacle_remembered"]
+
+    h.wait_for(lambda: bool(remembered()), 40, "an obstacle remembered")
+    h.service.request_stop("end of test")
+    h.join()
+    names = {kw["data"]["obstacle"] for kw in remembered()}
+    assert names <= set(h.service.obstacle_names.values()) and names
+    assert names <= {r.name for r in core.memory.remembered}
+    assert any(e["kind"] == "obstacle_remembered" for e in h.events())  # in the run record too

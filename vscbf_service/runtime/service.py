@@ -613,6 +613,10 @@ class Service:
                plan: TaskStep | None, step: ControlStep | None, u: np.ndarray, reason: str, target: Any,
                obstacles: dict[str, Any], t0: float) -> None:
         done_s = self.clock()
+        if step is not None:  # the obstacle memory: first sightings, obstacles that moved
+            for e in step.memory_events:
+                self.event(f"obstacle_{e.kind}", e.message, level="warning" if e.kind == "moved" else "info",
+                           obstacle=e.name)
         latency = done_s - arrival_s
         st = self.stats
         st.cycles += 1
