@@ -64,6 +64,10 @@ class RecordingTelemetry:
     def poll_command(self) -> Any:
         return self.commands.pop(0) if self.commands else None
 
+    def take_clear_memory(self) -> bool:
+        asked, self.clear_memory = getattr(self, "clear_memory", False), False
+        return asked
+
 
 @pytest.fixture
 def harness(tmp_path):
@@ -460,9 +464,18 @@ def test_the_obstacle_memory_publishes_its_events(harness):
         return [kw for k, _m, kw in list(h.telemetry.events) if k == "obstacle_remembered"]
 
     h.wait_for(lambda: bool(remembered()), 40, "an obstacle remembered")
-    h.service.request_stop("end of test")
-    h.join()
     names = {kw["data"]["obstacle"] for kw in remembered()}
     assert names <= set(h.service.obstacle_names.values()) and names
     assert names <= {r.name for r in core.memory.remembered}
-    assert any(e["kind"] == "obstacle_remembered" for e in h.events())  # in the run record too
+    # the operator's clear_memory command forgets them, with an event each
+    h.telemetry.clear_memory = True
+
+    def cleared() -> set[str]:
+        return {kw["data"]["obstacle"] for k, _m, kw in list(h.telemetry.events) if k == "obstacle_cleared"}
+
+    h.wait_for(lambda: bool(cleared()), 5, "the memory cleared")
+    h.service.request_stop("end of test")
+    h.join()
+    assert names <= cleared()
+    kinds = {e["kind"] for e in h.events()}  # in the run record too
+    assert {"obstacle_remembered", "obstacle_cleared"} <= kinds

@@ -699,3 +699,17 @@ def test_interpreter_exits_with_an_open_publisher_and_a_connected_monitor(port):
         if child.poll() is None:
             child.kill()
             child.wait(10)
+
+
+def test_clear_memory_is_kept_apart_from_pause_and_resume():
+    from vscbf_service.telemetry.commands import Command, CommandInbox, parse_command
+
+    assert parse_command(b"clear_memory") is Command.CLEAR_MEMORY
+    assert parse_command(b'{"schema": "vscbf.cmd/1", "command": "clear_memory"}') is Command.CLEAR_MEMORY
+    inbox = CommandInbox()
+    inbox.push(Command.PAUSE)
+    inbox.push(Command.CLEAR_MEMORY)
+    inbox.push(Command.CLEAR_MEMORY)
+    assert inbox.poll() is Command.PAUSE  # the clear did not displace the pause
+    assert inbox.take_clear_memory() and not inbox.take_clear_memory()  # once
+    assert inbox.poll() is None

@@ -263,7 +263,7 @@ class DashboardServer:
         robot = self._body_robot(body)
         if not isinstance(body.get("command"), str):
             raise _ReplyError(HTTPStatus.BAD_REQUEST,
-                              'expected {"robot": NAME, "command": pause|resume|stop}')
+                              'expected {"robot": NAME, "command": pause|resume|stop|clear_memory}')
         command = self.fleet.check_command(robot, body["command"], self.link.zid, self.config.read_only)
         try:
             self.link.send_command(robot, command)

@@ -405,6 +405,9 @@ class Service:
                 self.paused = False
                 self.event("resumed", "resume command")
                 self._status()
+            if self.telemetry.take_clear_memory():
+                for e in self.core.clear_memory():
+                    self.event("obstacle_cleared", f"clear_memory command: {e.message}", obstacle=e.name)
         if not self._stop_cause:
             return None
         detected = self.clock()

@@ -16,6 +16,8 @@ class Command(enum.StrEnum):
     PAUSE = "pause"
     RESUME = "resume"
     STOP = "stop"
+    #: forget the remembered obstacles (control.memory)
+    CLEAR_MEMORY = "clear_memory"
 
 
 def parse_command(payload: bytes) -> Command | None:
@@ -48,20 +50,32 @@ class CommandInbox:
 
     Stop always wins: a ``stop`` among the commands of one poll is what that poll
     returns, and every later poll returns ``stop`` too. Otherwise a poll returns the
-    last of the pause/resume commands since the previous poll, or None.
+    last of the pause/resume commands since the previous poll, or None. A
+    ``clear_memory`` is not one of them (it neither pauses nor resumes): it is kept
+    apart until :meth:`take_clear_memory`.
     """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._pending: list[Command] = []
         self._stopped = False
+        self._clear_memory = False
 
     def push(self, command: Command) -> None:
         """Record a command (any thread)."""
         with self._lock:
+            if command is Command.CLEAR_MEMORY:
+                self._clear_memory = True
+                return
             if command is Command.STOP:
                 self._stopped = True
             self._pending.append(command)
+
+    def take_clear_memory(self) -> bool:
+        """Whether a ``clear_memory`` came since the last call (any number of them: one clear)."""
+        with self._lock:
+            asked, self._clear_memory = self._clear_memory, False
+        return asked
 
     def poll(self) -> Command | None:
         """The command to act on now, or None (see the class docstring)."""

@@ -154,7 +154,7 @@ CONFIG_FIELDS: Mapping[str, str] = {
 #: ``vscbf.cmd/1``: a command put on ``vscbf/<robot>/cmd`` (or just the word as text).
 COMMAND_FIELDS: Mapping[str, str] = {
     "schema": '"vscbf.cmd/1" (optional)',
-    "command": "pause, resume or stop",
+    "command": "pause, resume, stop or clear_memory (forget the remembered obstacles)",
 }
 
 

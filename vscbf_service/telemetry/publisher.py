@@ -338,6 +338,10 @@ class TelemetryPublisher:
         """The command to act on now (stop always wins), or None; see :class:`CommandInbox`."""
         return self._commands.poll()
 
+    def take_clear_memory(self) -> bool:
+        """Whether a ``clear_memory`` command came since the last call."""
+        return self._commands.take_clear_memory()
+
     @property
     def stop_requested(self) -> bool:
         """Whether a ``stop`` command has been received."""
@@ -387,7 +391,8 @@ class TelemetryPublisher:
         with self._cv:
             self._n["commands_received" if command is not None else "commands_rejected"] += 1
         if command is None:
-            self.publish_event("command_rejected", "not a command (pause, resume, stop)", level="warning")
+            self.publish_event("command_rejected", "not a command (pause, resume, stop, clear_memory)",
+                               level="warning")
         else:
             self.publish_event("command", f"received {command.value}", data={"command": command.value})
 

@@ -295,6 +295,7 @@
     $("btn-pause").addEventListener("click", () => sendCommand("pause"));
     $("btn-resume").addEventListener("click", () => sendCommand("resume"));
     $("btn-stop").addEventListener("click", () => sendCommand("stop"));
+    $("btn-clear-memory").addEventListener("click", () => sendCommand("clear_memory"));
     $("watch-form").addEventListener("submit", async (e) => {
       e.preventDefault();
       const name = $("watch-name").value.trim();
