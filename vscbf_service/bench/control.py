@@ -192,9 +192,13 @@ def _replay(cfg: VscbfConfig, qps: list[QPData], active: np.ndarray) -> dict[str
 
     box = cm.theta_box(cfg.camera.bounds, cfg.workspace.point_box_m)
 
+    # the recorded QPs' shape: the core's filter has h_geo rows only when something gives them
+    # (a workcell, the obstacle memory); the replaying filters must have the same rows
+    n_geo = qps[0].P.shape[0] - (kin_nq + 12 + cfg.filter.max_obstacles)
+
     def fresh(solver: str) -> SafetyFilter:
         fcfg = dataclasses.replace(cfg.filter, mode="exact", solver=solver)  # type: ignore[arg-type]
-        return SafetyFilter(fcfg, box, limits, y_xi, kin_nq)
+        return SafetyFilter(fcfg, box, limits, y_xi, kin_nq, geometry_rows=n_geo)
 
     refs = [rp.reference_optimum(qp) for qp in qps]
     entries: dict[str, rp.ReplayEntry] = {
