@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import threading
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -22,6 +24,7 @@ import numpy as np
 import pytest
 from browser import launch_browser, page_without_errors, screenshot_saver, text_of
 from service_process import free_port, wait_for
+from zenoh_tls import OPERATOR, dashboard_zenoh_file, shared_certs, tls_telemetry
 
 from vscbf_service.control.core import ControlStep
 from vscbf_service.control.estimator import EstimatorStatus
@@ -100,9 +103,13 @@ class LiveRobot:
     def __init__(self, robot: str = "ur3", *, rate_hz: float = 100.0, task_state: str = "servo",
                  commands: bool = False, port: int | None = None):
         self.port = port or free_port()
-        cfg = TelemetryConfig(robot=robot, listen=(f"tcp/127.0.0.1:{self.port}",), commands_enabled=commands,
-                              allowed_command_peers=(DASHBOARD_ZID,) if commands else ())
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        if commands:  # commands need authenticated operators: mutual TLS
+            cfg = tls_telemetry(shared_certs(), self.port, robot=robot, commands_enabled=True,
+                                operator_identities=(OPERATOR,))
+            self.endpoint = f"tls/localhost:{self.port}"
+        else:
+            cfg = TelemetryConfig(robot=robot, listen=(f"tcp/127.0.0.1:{self.port}",))
+            self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.pub = TelemetryPublisher(cfg, config_snapshot={"robot": robot})
         self.period_s = 1.0 / rate_hz
         self.task_state = task_state
@@ -150,6 +157,8 @@ class LiveRobot:
 
 @contextmanager
 def dashboard(*endpoints: str, **overrides: Any) -> Iterator[Dashboard]:
+    if any(e.startswith("tls/") for e in endpoints) and "zenoh_config_file" not in overrides:
+        overrides["zenoh_config_file"] = dashboard_zenoh_file(shared_certs(), OPERATOR)
     cfg = DashboardConfig(connect=tuple(endpoints), port=0, **overrides)
     dash = Dashboard(cfg).start()
     try:
@@ -159,9 +168,24 @@ def dashboard(*endpoints: str, **overrides: Any) -> Iterator[Dashboard]:
         assert dash.close(WAIT_S)
 
 
-def http(url: str, body: Any = None, headers: dict[str, str] | None = None) -> tuple[int, bytes, Any]:
+def page_token(base: str) -> str:
+    """The token of a freshly served page (as the page's script reads it)."""
+    with urllib.request.urlopen(base, timeout=WAIT_S) as resp:
+        page = resp.read().decode()
+    match = re.search(r'<meta name="vscbf-token" content="([^"]+)">', page)
+    assert match, "the page carries no token"
+    return match.group(1)
+
+
+def http(url: str, body: Any = None, headers: dict[str, str] | None = None, *,
+         as_page: bool = True) -> tuple[int, bytes, Any]:
+    """GET, or POST ``body``; a POST comes as the page's would (its Origin and token) if ``as_page``."""
     data = None if body is None else (body if isinstance(body, bytes) else json.dumps(body).encode())
     hdrs = {"Content-Type": "application/json"} if body is not None else {}
+    if body is not None and as_page:
+        parts = urllib.parse.urlsplit(url)
+        hdrs["Origin"] = f"{parts.scheme}://{parts.netloc}"
+        hdrs["X-Vscbf-Token"] = page_token(f"{parts.scheme}://{parts.netloc}/")
     hdrs.update(headers or {})
     req = urllib.request.Request(url, data=data, headers=hdrs, method="POST" if body is not None else "GET")
     try:
@@ -350,7 +374,7 @@ def test_fleet_memory_is_bounded_over_hours():
     assert len(fleet.names()) == 3  # the robot silent longest is forgotten
 
 
-def test_commands_are_refused_unless_the_service_enables_them_for_this_zid():
+def test_commands_are_refused_unless_the_service_enables_them():
     fleet = Fleet(clock=FakeClock())
     fleet.add("ur3")
     with pytest.raises(CommandRefusedError, match="no status reply"):
@@ -363,14 +387,14 @@ def test_commands_are_refused_unless_the_service_enables_them_for_this_zid():
     assert isinstance(refused.value, VscbfError)
     fleet.on_status("ur3", json.dumps({**status, "commands_enabled": True}).encode())
     assert fleet.check_command("ur3", "stop", DASHBOARD_ZID).value == "stop"
-    config = {"schema": "vscbf.config/1", "robot": "ur3", "telemetry": {"allowed_command_peers": ["a1b2"]}}
+    # Who may command is the service's access control's (operator identities, never served).
+    config = {"schema": "vscbf.config/1", "robot": "ur3", "telemetry": {"commands_enabled": True}}
     fleet.on_config("ur3", json.dumps(config).encode())
-    with pytest.raises(CommandRefusedError, match="d45b0a1d is not in the service's"):
-        fleet.check_command("ur3", "pause", DASHBOARD_ZID)
+    assert not fleet.needs_config("ur3")
     assert fleet.check_command("ur3", "pause", "a1b2").value == "pause"
     with pytest.raises(CommandRefusedError, match="read-only"):
         fleet.check_command("ur3", "stop", "a1b2", read_only=True)
-    with pytest.raises(CommandRefusedError, match="unknown command; known: pause, resume, stop"):
+    with pytest.raises(CommandRefusedError, match="unknown command; known: pause, resume, stop, start"):
         fleet.check_command("ur3", "halt", "a1b2")
     with pytest.raises(UnknownRobotError):
         fleet.check_command("ur9", "stop", "a1b2")
@@ -489,23 +513,36 @@ def test_command_reaches_the_service_through_its_access_control():
         assert status == 202 and json.loads(body) == {"robot": "ur3", "command": "pause", "sent": True}
         assert wait_for(lambda: robot.pub.counters.commands_received == 1)
         assert robot.pub.poll_command() is not None
+        # sent on the dashboard's own key; the service names the sender from it
+        assert robot.pub.take_audit() == [{"command": "pause", "sender": OPERATOR, "accepted": True}]
         kinds = [e["kind"] for e in poll(dash, "ur3")["robot"]["events"]]
         assert "command_sent" in kinds
         assert wait_for(lambda: any(e["kind"] == "command" for e in poll(dash, "ur3")["robot"]["events"]))
 
 
-def test_a_dashboard_with_another_zid_is_refused_and_the_acl_would_drop_it_anyway():
-    with LiveRobot("ur3", commands=True) as robot, dashboard(robot.endpoint, zid="abc123") as dash:
-        # both replies in: the config (its allowed peers) and the status (commands enabled)
-        assert wait_for(lambda: "ur3" in dash.fleet.names() and dash.fleet.needs_config("ur3") is False
-                        and "no status reply" not in dash.fleet.commands("ur3", dash.link.zid).reason)
-        reason = dash.fleet.commands("ur3", dash.link.zid).reason
-        assert "abc123 is not in the service's telemetry.allowed_command_peers (d45b0a1d)" in reason
-        assert http(dash.url + "api/command", {"robot": "ur3", "command": "stop"})[0] == 409
-        from vscbf_service.telemetry import Command
+def test_a_dashboard_without_an_identity_sends_no_command():
+    from vscbf_service.dashboard.errors import DashboardError
+    from vscbf_service.dashboard.link import ZenohLink
+    from vscbf_service.telemetry import Command
 
-        dash.link.send_command("ur3", Command.STOP)  # straight onto Zenoh, past the dashboard's check
-        time.sleep(0.3)
+    cfg = DashboardConfig(connect=("tcp/127.0.0.1:7447",), port=0)
+    link = ZenohLink(cfg, Fleet(FleetLimits()))
+    with pytest.raises(DashboardError, match=r"no identity.*vscbf/ur3/cmd/<identity>"):
+        link.send_command("ur3", Command.STOP)
+
+
+def test_a_viewer_dashboard_cannot_command_even_with_the_operators_zid_and_name():
+    certs = shared_certs()
+    viewer = dashboard_zenoh_file(certs, "viewer-bob")
+    with LiveRobot("ur3", commands=True) as robot, \
+            dashboard(robot.endpoint, zid=DASHBOARD_ZID, zenoh_config_file=viewer) as dash:
+        assert dash.link._identity == "viewer-bob"
+        assert wait_for(lambda: "ur3" in dash.fleet.names()
+                        and dash.fleet.commands("ur3", dash.link.zid).enabled)
+        dash.link._identity = OPERATOR  # a claim in the payload admits nothing: the certificate does
+        status, _, _ = http(dash.url + "api/command", {"robot": "ur3", "command": "stop"})
+        assert status == 202  # sent, and dropped by the service's access control
+        time.sleep(0.5)
         assert robot.pub.counters.commands_received == 0 and not robot.pub.stop_requested
 
 
@@ -519,7 +556,7 @@ def test_a_client_waits_for_a_late_robot_and_finds_one_with_access_control_by_na
         assert wait_for(lambda: dash.link.status().attempts >= 2, 5.0)
         assert dash.link.status().state == "connecting" and dash.link.zid is None
         assert poll(dash)["robots"][0]["robot"] == "ur3"
-        with LiveRobot("ur3", commands=True, port=port):
+        with LiveRobot("ur3", port=port):  # access control on (it always is)
             # Access control admits only vscbf/ur3/**: the client sees it because it is named.
             assert wait_for(lambda: poll(dash, "ur3")["robot"]["age_s"] is not None)
             assert wait_for(lambda: poll(dash, "ur3")["robot"]["alive"] is True)
@@ -673,3 +710,55 @@ def test_the_stop_button_stops_the_robot(browser, page, shots):
         page.wait_for_function(
             "document.getElementById('cmd-result').textContent.includes('sent stop to ur3')", timeout=5000)
         shots(page, "stopped")
+
+
+def test_an_explicit_mode_never_makes_the_dashboard_listen_where_the_file_does_not(tmp_path):
+    from vscbf_service.cli import build_parser
+    from vscbf_service.dashboard.cli import config_from_args
+
+    conf = tmp_path / "z.json5"
+    conf.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7448"] } }')
+    args = build_parser().parse_args(["dashboard", "--zenoh-config", str(conf)])
+    cfg = config_from_args(args)
+    assert cfg.mode is None and json.loads(cfg.zenoh_config().get_json("mode")) == "client"  # the file's
+    for mode in ("peer", "client"):
+        args = build_parser().parse_args(["dashboard", "--zenoh-config", str(conf), "--mode", mode])
+        zconf = config_from_args(args).zenoh_config()
+        assert json.loads(zconf.get_json("mode")) == mode
+        # Zenoh's default for a peer is every interface (tcp/[::]:0): never taken silently.
+        assert json.loads(zconf.get_json("listen/endpoints")) == []
+    args = build_parser().parse_args(["dashboard", "--zenoh-config", str(conf), "--mode", "peer",
+                                      "--listen", "tcp/127.0.0.1:7450"])
+    listen = json.loads(config_from_args(args).zenoh_config().get_json("listen/endpoints"))
+    assert listen == ["tcp/127.0.0.1:7450"]
+
+
+def test_posts_need_this_origin_and_a_served_pages_token_and_no_page_can_be_framed():
+    with LiveRobot("ur3", commands=True) as robot, dashboard(robot.endpoint) as dash:
+        assert wait_for(lambda: "ur3" in dash.fleet.names()
+                        and dash.fleet.commands("ur3", dash.link.zid).enabled)
+        origin = dash.url.rstrip("/")
+        token = page_token(dash.url)
+        assert page_token(dash.url) != token  # one per page served
+        pause = {"robot": "ur3", "command": "pause"}
+        for headers, words in [
+            ({}, "no Origin"),  # no Origin, no token
+            ({"X-Vscbf-Token": token}, "no Origin"),
+            ({"Origin": origin}, "X-Vscbf-Token"),
+            ({"Origin": origin, "X-Vscbf-Token": "guessed"}, "X-Vscbf-Token"),
+            ({"Origin": "http://evil.example", "X-Vscbf-Token": token}, "evil.example"),
+        ]:
+            status, body, _ = http(dash.url + "api/command", pause, headers, as_page=False)
+            assert status == 403 and words in json.loads(body)["error"], (headers, body)
+            status, _, _ = http(dash.url + "api/watch", {"robot": "cell-x"}, headers, as_page=False)
+            assert status == 403
+        time.sleep(0.3)
+        assert robot.pub.counters.commands_received == 0
+        status, _, _ = http(dash.url + "api/command", pause, {"Origin": origin, "X-Vscbf-Token": token},
+                            as_page=False)
+        assert status == 202
+        assert wait_for(lambda: robot.pub.counters.commands_received == 1)
+        for path in ("", "api/poll", "static/dashboard.js", "api/nothing"):
+            _, _, headers = http(dash.url + path)
+            assert headers["X-Frame-Options"] == "DENY", path
+            assert "frame-ancestors 'none'" in headers["Content-Security-Policy"], path

@@ -1,4 +1,9 @@
-"""Commands on ``vscbf/<robot>/cmd``: parsing, and the inbox the control loop polls."""
+"""Commands on ``vscbf/<robot>/cmd/<identity>``: parsing, refusals, and the inbox the loop polls.
+
+The sender of a command is the last chunk of its key expression, which the access
+control admits only from that identity (:mod:`vscbf_service.telemetry.access`); a
+payload's ``sender`` is never read.
+"""
 
 from __future__ import annotations
 
@@ -8,14 +13,41 @@ import threading
 
 from vscbf_service.telemetry.messages import SCHEMA_CMD
 
-__all__ = ["Command", "CommandInbox", "parse_command"]
+__all__ = [
+    "NOT_AN_OPERATOR",
+    "NOT_A_COMMAND",
+    "Command",
+    "CommandInbox",
+    "parse_command",
+    "refusal_message",
+    "unauthenticated_reason",
+]
+
+#: why a command from an operator is refused: its payload is none of the commands
+NOT_A_COMMAND = "not pause, resume, stop, start or clear_memory"
+#: why a put on vscbf/<robot>/cmd/<x> is refused when <x> is no operator identity (the
+#: access control admits none: e.g. a wildcard key)
+NOT_AN_OPERATOR = "not on an operator's key"
+
+
+def unauthenticated_reason(robot: str) -> str:
+    """Why a put on the plain ``vscbf/<robot>/cmd`` is refused (its sender is unknown)."""
+    return f"unauthenticated: commands go on vscbf/{robot}/cmd/<identity>"
+
+
+def refusal_message(count: int, reasons: dict[str, int]) -> str:
+    """``"3 command(s) refused: 2 unauthenticated: ...; 1 not pause, ..."``."""
+    return f"{count} command(s) refused: " + "; ".join(f"{n} {why}" for why, n in reasons.items())
+
 
 class Command(enum.StrEnum):
-    """What a peer may ask on ``vscbf/<robot>/cmd``."""
+    """What an operator may ask on ``vscbf/<robot>/cmd/<identity>``."""
 
     PAUSE = "pause"
     RESUME = "resume"
     STOP = "stop"
+    #: ends a hold (a service that came up after an abnormal exit); nothing else
+    START = "start"
     #: forget the remembered obstacles (control.memory)
     CLEAR_MEMORY = "clear_memory"
 
@@ -49,10 +81,10 @@ class CommandInbox:
     """Commands received from Zenoh, for the control loop to poll (thread-safe).
 
     Stop always wins: a ``stop`` among the commands of one poll is what that poll
-    returns, and every later poll returns ``stop`` too. Otherwise a poll returns the
-    last of the pause/resume commands since the previous poll, or None. A
-    ``clear_memory`` is not one of them (it neither pauses nor resumes): it is kept
-    apart until :meth:`take_clear_memory`.
+    returns, and every later poll returns ``stop`` too. Then a ``start`` received since
+    the previous poll; otherwise a poll returns the last of the pause/resume commands
+    since the previous poll, or None. A ``clear_memory`` is neither (it does not pause,
+    resume or end a hold): it is kept apart until :meth:`take_clear_memory`.
     """
 
     def __init__(self) -> None:
@@ -60,6 +92,7 @@ class CommandInbox:
         self._pending: list[Command] = []
         self._stopped = False
         self._clear_memory = False
+        self._start = False
 
     def push(self, command: Command) -> None:
         """Record a command (any thread)."""
@@ -69,6 +102,9 @@ class CommandInbox:
                 return
             if command is Command.STOP:
                 self._stopped = True
+            if command is Command.START:  # kept apart: a later pause/resume must not hide it
+                self._start = True
+                return
             self._pending.append(command)
 
     def take_clear_memory(self) -> bool:
@@ -80,9 +116,13 @@ class CommandInbox:
     def poll(self) -> Command | None:
         """The command to act on now, or None (see the class docstring)."""
         with self._lock:
-            pending, self._pending = self._pending, []
             if self._stopped:
+                self._pending = []
                 return Command.STOP
+            if self._start:
+                self._start = False
+                return Command.START
+            pending, self._pending = self._pending, []
         return pending[-1] if pending else None
 
     @property
