@@ -28,6 +28,7 @@ from vscbf_service.errors import ConfigError
 from vscbf_service.telemetry import Command, TelemetryPublisher
 from vscbf_service.telemetry.access import check_zenoh_config
 from vscbf_service.telemetry.certs import SERVICE_CN, common_name, init_certs
+from vscbf_service.telemetry.commands import NOT_A_COMMAND
 
 WAIT_S = 10.0
 SETTLE_S = 0.5  # after the forgers' puts, before the subscriber's inbox is judged
@@ -186,7 +187,7 @@ def test_refused_commands_are_one_event_a_second_with_a_count(certs):
             assert sum(e["data"]["count"] for e in refused) == 500
             assert len(refused) <= elapsed + 3, (len(refused), elapsed)
             # each report says why and who (the verified identity)
-            assert sum(e["data"]["reasons"]["not pause, resume, stop or start"] for e in refused) == 500
+            assert sum(e["data"]["reasons"][NOT_A_COMMAND] for e in refused) == 500
             assert sum(e["data"]["senders"]["operator-alice"] for e in refused) == 500
         finally:
             sub.undeclare()
@@ -236,6 +237,35 @@ def test_an_operator_cannot_send_a_command_as_another_operator(two_operators):
         finally:
             alice.close()
             bob.close()
+
+
+def test_clear_memory_is_taken_only_from_an_operator_on_its_own_key_and_audited(two_operators):
+    """The obstacle memory's clear goes through the same access control and audit as the others."""
+    port = free_port()
+    with tls_service(two_operators, port, commands_enabled=True, operator_identities=OPERATORS) as pub:
+        alice = tls_peer(two_operators, port, "operator-alice")
+        viewer = tls_peer(two_operators, port, "viewer-eve")
+        try:
+            assert wait_for(lambda: _connected(alice) and _connected(viewer), WAIT_S)
+            # a viewer on an operator's key, an operator on another's: dropped before the service
+            viewer.put("vscbf/ur3/cmd/operator-alice", _cmd("clear_memory", sender="operator-alice"))
+            alice.put("vscbf/ur3/cmd/operator-bob", _cmd("clear_memory"))
+            assert _counts(viewer) == (0, 0) and _counts(alice) == (0, 0)
+            # the plain cmd key: refused, never acted on
+            viewer.put("vscbf/ur3/cmd", "clear_memory")
+            assert _counts(viewer) == (0, 1)
+            assert not pub.take_clear_memory()
+            # the operator on its own key: taken, once, with its sender in the audit
+            alice.put("vscbf/ur3/cmd/operator-alice", _cmd("clear_memory", sender="operator-bob"))
+            assert wait_for(lambda: pub.counters.commands_received == 1, WAIT_S)
+            assert pub.take_clear_memory() and not pub.take_clear_memory()
+            assert pub.poll_command() is None  # neither a pause, a resume nor a start
+            audit = pub.take_audit()
+            assert {"command": "clear_memory", "sender": "operator-alice", "accepted": True} in audit
+            assert [a["count"] for a in audit if not a["accepted"]] == [1]
+        finally:
+            alice.close()
+            viewer.close()
 
 
 def test_a_command_is_recorded_with_the_identity_of_its_key_whatever_the_payload_claims(two_operators):

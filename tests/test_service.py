@@ -9,6 +9,7 @@ recovers or exits as its module docstring documents.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import math
@@ -69,6 +70,10 @@ class RecordingTelemetry:
 
     def poll_command(self) -> Any:
         return self.commands.pop(0) if self.commands else None
+
+    def take_clear_memory(self) -> bool:
+        asked, self.clear_memory = getattr(self, "clear_memory", False), False
+        return asked
 
 
 @pytest.fixture
@@ -283,6 +288,7 @@ def test_pause_and_resume_commands_hold_the_arm_and_stop_always_wins(harness):
 
 
 UNAUTHENTICATED = "unauthenticated: commands go on vscbf/ur3/cmd/<identity>"
+NOT_A_COMMAND = "not pause, resume, stop, start or clear_memory"
 
 
 def test_every_command_and_its_sender_is_in_the_run_record_and_the_journal(harness, caplog):
@@ -293,7 +299,7 @@ def test_every_command_and_its_sender_is_in_the_run_record_and_the_journal(harne
     with caplog.at_level(logging.INFO, logger="vscbf.service"):
         h.telemetry.audit += [{"command": "pause", "sender": "operator-alice", "accepted": True},
                               {"count": 37, "senders": {"operator-alice": 7}, "accepted": False,
-                               "reasons": {UNAUTHENTICATED: 30, "not pause, resume, stop or start": 7}}]
+                               "reasons": {UNAUTHENTICATED: 30, NOT_A_COMMAND: 7}}]
         h.telemetry.commands.append(Command.PAUSE)
         h.wait_for(lambda: h.service.paused, 2, "paused")
         h.telemetry.commands.append(Command.STOP)
@@ -306,7 +312,7 @@ def test_every_command_and_its_sender_is_in_the_run_record_and_the_journal(harne
     assert refused["data"]["reasons"][UNAUTHENTICATED] == 30
     assert refused["data"]["senders"] == {"operator-alice": 7}
     assert refused["message"] == \
-        f"37 command(s) refused: 30 {UNAUTHENTICATED}; 7 not pause, resume, stop or start"
+        f"37 command(s) refused: 30 {UNAUTHENTICATED}; 7 not pause, resume, stop, start or clear_memory"
     assert any("received pause from operator-alice" in r.getMessage() for r in caplog.records)
     # Not published again: the publisher has put it on telemetry already.
     assert not [k for k, _, _ in h.telemetry.events if k in ("command", "commands_refused")]
@@ -487,6 +493,33 @@ def test_a_killed_service_loses_at_most_the_last_second_of_its_run_record(tmp_pa
     assert rec.t_s.size > 30
     killed_t_s = started_t_s + (killed_wall - started_wall)  # the kill, in service time
     assert rec.t_s[-1] >= killed_t_s - 1.0, (rec.t_s[-1], killed_t_s)
+
+
+def test_the_obstacle_memory_publishes_its_events(harness):
+    core = harness.service.core
+    core.cfg = dataclasses.replace(core.cfg, workspace=dataclasses.replace(core.cfg.workspace,
+                                                                           remember_obstacles=True))
+    h = harness.start()
+
+    def remembered() -> list[Any]:
+        return [kw for k, _m, kw in list(h.telemetry.events) if k == "obstacle_remembered"]
+
+    h.wait_for(lambda: bool(remembered()), 40, "an obstacle remembered")
+    names = {kw["data"]["obstacle"] for kw in remembered()}
+    assert names <= set(h.service.obstacle_names.values()) and names
+    assert names <= {r.name for r in core.memory.remembered}
+    # the operator's clear_memory command forgets them, with an event each
+    h.telemetry.clear_memory = True
+
+    def cleared() -> set[str]:
+        return {kw["data"]["obstacle"] for k, _m, kw in list(h.telemetry.events) if k == "obstacle_cleared"}
+
+    h.wait_for(lambda: bool(cleared()), 5, "the memory cleared")
+    h.service.request_stop("end of test")
+    h.join()
+    assert names <= cleared()
+    kinds = {e["kind"] for e in h.events()}  # in the run record too
+    assert {"obstacle_remembered", "obstacle_cleared"} <= kinds
 
 
 # ----------------------------------------------------------------------------- no motion without an operator

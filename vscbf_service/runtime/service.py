@@ -447,6 +447,9 @@ class Service:
                 self.paused = False
                 self.event("resumed", "resume command")
                 self._status()
+            if self.telemetry.take_clear_memory():
+                for e in self.core.clear_memory():
+                    self.event("obstacle_cleared", f"clear_memory command: {e.message}", obstacle=e.name)
         if self._start_requested is not None:
             sender, self._start_requested = self._start_requested, None
             if self.held is not None:
@@ -672,6 +675,10 @@ class Service:
                plan: TaskStep | None, step: ControlStep | None, u: np.ndarray, reason: str, target: Any,
                obstacles: dict[str, Any], t0: float) -> None:
         done_s = self.clock()
+        if step is not None:  # the obstacle memory: first sightings, obstacles that moved
+            for e in step.memory_events:
+                self.event(f"obstacle_{e.kind}", e.message, level="warning" if e.kind == "moved" else "info",
+                           obstacle=e.name)
         latency = done_s - arrival_s
         st = self.stats
         st.cycles += 1

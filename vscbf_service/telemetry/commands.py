@@ -24,7 +24,7 @@ __all__ = [
 ]
 
 #: why a command from an operator is refused: its payload is none of the commands
-NOT_A_COMMAND = "not pause, resume, stop or start"
+NOT_A_COMMAND = "not pause, resume, stop, start or clear_memory"
 #: why a put on vscbf/<robot>/cmd/<x> is refused when <x> is no operator identity (the
 #: access control admits none: e.g. a wildcard key)
 NOT_AN_OPERATOR = "not on an operator's key"
@@ -48,6 +48,8 @@ class Command(enum.StrEnum):
     STOP = "stop"
     #: ends a hold (a service that came up after an abnormal exit); nothing else
     START = "start"
+    #: forget the remembered obstacles (control.memory)
+    CLEAR_MEMORY = "clear_memory"
 
 
 def parse_command(payload: bytes) -> Command | None:
@@ -81,24 +83,35 @@ class CommandInbox:
     Stop always wins: a ``stop`` among the commands of one poll is what that poll
     returns, and every later poll returns ``stop`` too. Then a ``start`` received since
     the previous poll; otherwise a poll returns the last of the pause/resume commands
-    since the previous poll, or None.
+    since the previous poll, or None. A ``clear_memory`` is neither (it does not pause,
+    resume or end a hold): it is kept apart until :meth:`take_clear_memory`.
     """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._pending: list[Command] = []
         self._stopped = False
+        self._clear_memory = False
         self._start = False
 
     def push(self, command: Command) -> None:
         """Record a command (any thread)."""
         with self._lock:
+            if command is Command.CLEAR_MEMORY:
+                self._clear_memory = True
+                return
             if command is Command.STOP:
                 self._stopped = True
             if command is Command.START:  # kept apart: a later pause/resume must not hide it
                 self._start = True
                 return
             self._pending.append(command)
+
+    def take_clear_memory(self) -> bool:
+        """Whether a ``clear_memory`` came since the last call (any number of them: one clear)."""
+        with self._lock:
+            asked, self._clear_memory = self._clear_memory, False
+        return asked
 
     def poll(self) -> Command | None:
         """The command to act on now, or None (see the class docstring)."""

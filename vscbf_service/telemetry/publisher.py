@@ -356,6 +356,10 @@ class TelemetryPublisher:
         """The command to act on now (stop always wins), or None; see :class:`CommandInbox`."""
         return self._commands.poll()
 
+    def take_clear_memory(self) -> bool:
+        """Whether a ``clear_memory`` command came since the last call."""
+        return self._commands.take_clear_memory()
+
     def take_audit(self) -> list[dict[str, Any]]:
         """The commands received since the last call, for the service's record.
 

@@ -302,6 +302,7 @@
     $("btn-resume").addEventListener("click", () => sendCommand("resume"));
     $("btn-start").addEventListener("click", () => sendCommand("start"));
     $("btn-stop").addEventListener("click", () => sendCommand("stop"));
+    $("btn-clear-memory").addEventListener("click", () => sendCommand("clear_memory"));
     $("watch-form").addEventListener("submit", async (e) => {
       e.preventDefault();
       const name = $("watch-name").value.trim();
