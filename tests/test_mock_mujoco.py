@@ -234,6 +234,7 @@ def test_position_limit_is_a_protective_stop_and_the_arm_may_leave_it(scene, mod
         assert hi == pytest.approx(2 * math.pi - 0.01)
         c = r.controller
         c.load_program(render_control_script(ControlScriptParams(regs, watchdog_min_hz=0.01)), "test")
+        c.tick()  # the program starts: it reads the sequence register it will compare
         seq = 0
         for _ in range(20):  # 2 s at +1 rad/s on wrist 3: through the limit
             seq += 1

@@ -399,6 +399,7 @@ def test_speedj_time_expiry_decelerates_to_rest(lockstep):
     regs = RegisterMap()
     c = lockstep.controller
     assert c.load_program(render_control_script(ControlScriptParams(regs)), "test")
+    c.tick()  # the program starts: it reads the sequence register it will compare
     command = _command(regs, 1, 1, qd=(0, 0.4, 0, 0, 0, 0), accel=4.0, t=0.3)
     _step_fed(lockstep, 75, command)  # 0.15 s: ramp 0.1 s then cruise
     assert lockstep.backend.state().qd_rad_s[1] == pytest.approx(0.4)
@@ -414,6 +415,7 @@ def test_acceleration_limit_and_stopj_and_gripper(lockstep):
     regs = RegisterMap()
     c = lockstep.controller
     c.load_program(render_control_script(ControlScriptParams(regs)), "test")
+    c.tick()  # the program starts: it reads the sequence register it will compare
     _step_fed(lockstep, 50, _command(regs, 1, 1, qd=(1.0, -0.5, 0, 0, 0, 0), accel=2.0, t=0.4))
     # 0.1 s at 2 rad/s² on the leading axis; the other joint arrives at the same time
     qd = lockstep.backend.state().qd_rad_s
@@ -431,6 +433,7 @@ def test_position_limit_triggers_a_protective_stop(lockstep):
     regs = RegisterMap()
     c = lockstep.controller
     c.load_program(render_control_script(ControlScriptParams(regs, watchdog_min_hz=0.01)), "t")
+    c.tick()  # the program starts: it reads the sequence register it will compare
     for seq in range(1, 31):  # 3 s of 3 rad/s on the last wrist: past 2π
         c.write_inputs(_command(regs, 1, seq, qd=(0, 0, 0, 0, 0, 3.0), accel=40.0, t=0.2))
         lockstep.step(50)
@@ -477,14 +480,18 @@ def test_script_port_cuts_off_an_endless_line(robot, monkeypatch):
     assert _wait(lambda: robot.controller.program is not None)
 
 
-def test_other_programs_are_logged_unsupported_never_run(robot):
+def test_any_program_runs_and_a_syntax_error_is_reported_and_not_run(robot):
+    # a one-line command (as python-urx sends) is a program of its own
     send_script(HOST, "speedj([0.1,0,0,0,0,0], 1.0, 0.5)\n", robot.secondary_port)
-    edited = render_control_script(ControlScriptParams()).replace("stopj(accel)", "stopl(accel)")
-    send_script(HOST, edited, robot.realtime_port)
-    assert _wait(lambda: len(robot.controller.unsupported) >= 2)
+    assert _wait(lambda: robot.backend.state().qd_rad_s[0] > 0.05)
+    assert _wait(lambda: robot.controller.program is None)  # it ends after its t
+    broken = render_control_script(ControlScriptParams()).replace("if seq != last_seq:", "if seq != :")
+    send_script(HOST, broken, robot.realtime_port)
+    assert _wait(lambda: any(m.kind == "error" for m in robot.controller.messages))
+    error = [m for m in robot.controller.messages if m.kind == "error"][-1]
+    assert error.text.startswith("Syntax error on line 15:") and error.line == 15
     assert robot.controller.program is None
-    assert "speedj([0.1" in robot.controller.unsupported[0]
-    # the real-time port accepts our own program as well
+    # the real-time port accepts a program as well
     send_script(HOST, render_control_script(ControlScriptParams()), robot.realtime_port)
     assert _wait(lambda: robot.controller.program is not None)
 

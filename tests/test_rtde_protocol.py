@@ -11,7 +11,6 @@ from drivers.rtde import protocol
 from drivers.rtde.control_script import (
     ControlScriptParams,
     RegisterMap,
-    parse_control_script,
     render_control_script,
 )
 from drivers.rtde.protocol import (
@@ -197,15 +196,16 @@ def test_register_map_defaults_to_the_external_client_range():
         RegisterMap(41)
 
 
-def test_control_script_round_trip_and_strict_recognition():
+def test_control_script_renders_the_parameters_and_parses_as_urscript():
+    from sim.mock_robot.urscript import parse
+
     params = ControlScriptParams(RegisterMap(30), period_s=0.008, watchdog_min_hz=20.0)
     text = render_control_script(params)
     assert text.startswith("def vscbf_control():")
     assert 'rtde_set_watchdog("input_int_register_31", 20, "stop")' in text
     assert "speedj(qd, accel, 0.008)" in text and "stopj(accel)" in text
-    assert parse_control_script(text) == params
-    assert parse_control_script(text.replace("stopj(accel)", "movej(qd)")) is None
-    assert parse_control_script("speedj([0,0,0,0,0,0], 1.0, 0.1)") is None
+    program = parse(text)
+    assert program.name == "vscbf_control" and {"seq", "last_seq", "mode"} <= program.globals
 
 
 def test_control_script_params_validate():

@@ -4,7 +4,6 @@ from drivers.rtde.client import RTDEClient, RTDEClientConfig, RTDEInUseError
 from drivers.rtde.control_script import (
     ControlScriptParams,
     RegisterMap,
-    parse_control_script,
     render_control_script,
 )
 from drivers.rtde.secondary import send_script
@@ -15,7 +14,6 @@ __all__ = [
     "RTDEClientConfig",
     "RTDEInUseError",
     "RegisterMap",
-    "parse_control_script",
     "render_control_script",
     "send_script",
 ]

@@ -35,17 +35,11 @@ client means a stopped arm.
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
 from enum import IntEnum
 
 PROGRAM_NAME = "vscbf_control"
 SCRIPT_VERSION = 1
-_HEADER_RE = re.compile(
-    r"^\s*# vscbf control program v(?P<version>\d+): base=(?P<base>\d+) "
-    r"period=(?P<period>[0-9.]+) watchdog_hz=(?P<hz>[0-9.]+) gripper_output=(?P<out>\d+)$",
-    re.MULTILINE,
-)
 
 
 class Command(IntEnum):
@@ -202,27 +196,3 @@ def render_control_script(params: ControlScriptParams) -> str:
   end
 end
 """
-
-
-def parse_control_script(text: str) -> ControlScriptParams | None:
-    """Return the parameters of a program that is exactly ours, else None.
-
-    Recognition is strict: the header is read, the program re-rendered from it, and
-    the text must match byte for byte (bar surrounding whitespace). Any edit makes it
-    an unknown program.
-    """
-    match = _HEADER_RE.search(text)
-    if match is None or int(match["version"]) != SCRIPT_VERSION:
-        return None
-    try:
-        params = ControlScriptParams(
-            registers=RegisterMap(int(match["base"])),
-            period_s=float(match["period"]),
-            watchdog_min_hz=float(match["hz"]),
-            gripper_output=int(match["out"]),
-        )
-    except ValueError:
-        return None
-    if render_control_script(params).strip() != text.strip():
-        return None
-    return params

@@ -39,11 +39,23 @@ class RobotBackend(abc.ABC):
     """A UR3 plant: velocity targets in, joint state out."""
 
     @abc.abstractmethod
-    def set_velocity_target(self, qd_rad_s: Sequence[float], accel_rad_s2: float) -> None:
+    def set_velocity_target(self, qd_rad_s: Sequence[float] | np.ndarray, accel_rad_s2: float) -> None:
         """Accelerate towards joint speeds ``qd`` [rad/s], leading axis at ``accel`` [rad/s²].
 
         The same semantics as URScript ``speedj``: every joint arrives at once.
         """
+
+    @abc.abstractmethod
+    def set_position_target(self, q_rad: Sequence[float] | np.ndarray, dt_s: float) -> None:
+        """Move the joint position reference to ``q`` [rad] over the next step of ``dt_s`` [s].
+
+        What ``movej``, ``movel`` and ``servoj`` command each step; the joint speeds
+        this takes are clamped to the speed limits (the reference then lags).
+        """
+
+    @abc.abstractmethod
+    def hold(self) -> None:
+        """Stop the reference where it is (a finished position motion): zero speed, no ramp."""
 
     @abc.abstractmethod
     def halt(self) -> None:
@@ -62,7 +74,7 @@ class RobotBackend(abc.ABC):
 
 
 def velocity_target(
-    qd_rad_s: Sequence[float], accel_rad_s2: float, speed_limits_rad_s: np.ndarray, max_accel_rad_s2: float
+    qd_rad_s: Sequence[float] | np.ndarray, accel_rad_s2: float, speed_limits_rad_s: np.ndarray, max_accel_rad_s2: float
 ) -> tuple[np.ndarray, float]:
     """A commanded joint velocity made safe for a backend: (target [rad/s], accel [rad/s²]).
 

@@ -3,21 +3,28 @@
 Everything that the servers (RTDE, secondary, dashboard) do to the robot goes through
 :class:`MockController`, under one lock; :meth:`MockController.tick` advances the
 controller by one motion period and returns the snapshot that RTDE streams.
+
+Programs are URScript, run by the mock's interpreter (:mod:`sim.mock_robot.program`):
+any program, the project's own and ur_rtde's alike. A program that does not compile
+is reported (``Syntax error on line N: ...`` / ``Compile error: ...``) and not
+started; a runtime error stops it and is reported likewise. Reports go to the log,
+:attr:`MockController.messages` and the script interfaces' clients.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
-from collections import deque
-from collections.abc import Mapping
+from collections import Counter, deque
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 from drivers.robot import RobotMode, RuntimeState, SafetyMode, SafetyStatusBit
-from drivers.rtde.control_script import parse_control_script
 from drivers.rtde.protocol import ControllerVersion, Value
 from sim.mock_robot.backend import RobotBackend
-from sim.mock_robot.program import ControlProgram, Registers
+from sim.mock_robot.motion import Kinematics, MotionController
+from sim.mock_robot.program import Registers, RunningProgram
+from sim.mock_robot.urscript import URScriptError, URScriptSyntaxError
 
 _log = logging.getLogger(__name__)
 
@@ -37,6 +44,26 @@ class Snapshot:
     values: Mapping[str, Value]
 
 
+@dataclass(frozen=True)
+class ProgramMessage:
+    """A message of the controller about a program: ``kind`` textmsg, popup, error, info."""
+
+    time_s: float
+    kind: str
+    text: str
+    line: int = 0
+
+
+@dataclass
+class Watchdog:
+    """``rtde_set_watchdog``: ``variable`` must be written at ``min_hz`` at least."""
+
+    variable: str
+    min_hz: float
+    action: str
+    armed_s: float
+
+
 class MockController:
     """A UR controller's state machine around a :class:`RobotBackend`.
 
@@ -54,14 +81,33 @@ class MockController:
         self.robot_mode = RobotMode.RUNNING if start_running else RobotMode.POWER_OFF
         self.safety_mode = SafetyMode.NORMAL
         self.runtime_state = RuntimeState.STOPPED
-        self.program: ControlProgram | None = None
+        self.program: RunningProgram | None = None
         self.loaded_script: str | None = None
+        self.loaded_name: str | None = None
         self.unsupported: deque[str] = deque(maxlen=1000)
         self.events: deque[str] = deque(maxlen=1000)
+        self.messages: deque[ProgramMessage] = deque(maxlen=1000)
+        #: called with every program message (the script servers forward them)
+        self.message_listeners: list[Callable[[ProgramMessage], None]] = []
         self.ticks = 0
         self.time_s = 0.0
-        #: how many out-of-band stop programs (``def vscbf_stop(): stopj(a) end``) arrived
-        self.stop_programs = 0
+        #: how many programs started, by name
+        self.programs_started: Counter[str] = Counter()
+        #: the standard (0-7) and configurable (8-15) digital outputs
+        self.digital_outputs = [False] * 18
+        self.speed_slider_fraction = 1.0
+        self.popup_is_open = False
+        self.watchdog: Watchdog | None = None
+        #: interpreter cost of the recent steps [s] (threads and motion, not the physics)
+        self.step_costs_s: deque[float] = deque(maxlen=100_000)
+        self._kinematics: Kinematics | None = None
+        self._motions = MotionController(backend, self.period_s)
+        self._to_close: list[RunningProgram] = []
+
+    @property
+    def stop_programs(self) -> int:
+        """How many programs named ``vscbf_stop`` (the client's out-of-band stop) started."""
+        return self.programs_started["vscbf_stop"]
 
     # ------------------------------------------------------------------ RTDE side
 
@@ -75,7 +121,21 @@ class MockController:
                     regs.int_in[int(name.rsplit("_", 1)[1])] = int(value)  # type: ignore[arg-type]
                 elif name.startswith("input_double_register_"):
                     regs.double_in[int(name.rsplit("_", 1)[1])] = float(value)  # type: ignore[arg-type]
-                # other inputs (standard outputs, speed slider) are accepted and not modelled
+                elif name.startswith("input_bit_register_"):
+                    regs.bit_in[int(name.rsplit("_", 1)[1])] = bool(value)
+                elif name == "input_bit_registers0_to_31" or name == "input_bit_registers32_to_63":
+                    base = 0 if name.endswith("0_to_31") else 32
+                    for i in range(32):
+                        regs.bit_in[base + i] = bool(int(value) >> i & 1)  # type: ignore[arg-type]
+                elif name == "speed_slider_fraction" and values.get("speed_slider_mask", 0):
+                    self.speed_slider_fraction = min(max(float(value), 0.0), 1.0)  # type: ignore[arg-type]
+            for prefix, first in (("standard", 0), ("configurable", 8)):
+                if f"{prefix}_digital_output" in values:
+                    bits = int(values[f"{prefix}_digital_output"])  # type: ignore[arg-type]
+                    mask = int(values.get(f"{prefix}_digital_output_mask", 0))  # type: ignore[arg-type]
+                    for i in range(8):
+                        if mask >> i & 1:
+                            self.digital_outputs[first + i] = bool(bits >> i & 1)
             if "tool_digital_output" in values:
                 # the tool outputs an RTDE client sets directly: the bits its mask selects
                 bits = int(values["tool_digital_output"])  # type: ignore[arg-type]
@@ -84,51 +144,127 @@ class MockController:
                     if mask >> i & 1:
                         self.backend.set_tool_digital_output(i, bool(bits >> i & 1))
 
+    # ------------------------------------------------------------------ ControllerIO (the built-ins)
+
+    def set_standard_digital_out(self, index: int, value: bool) -> None:
+        """Drive standard output 0-7 or configurable output 8-15 (16-17 are the tool's)."""
+        if index >= 16:
+            self.backend.set_tool_digital_output(index - 16, value)
+        else:
+            self.digital_outputs[index] = value
+
+    def standard_digital_out(self, index: int) -> bool:
+        """Read back an output set by :meth:`set_standard_digital_out`."""
+        if index >= 16:
+            return self.tool_digital_out(index - 16)
+        return self.digital_outputs[index]
+
+    def set_tool_digital_out(self, index: int, value: bool) -> None:
+        """Drive tool output 0 or 1 (the gripper's)."""
+        self.backend.set_tool_digital_output(index, value)
+
+    def tool_digital_out(self, index: int) -> bool:
+        """Read back a tool output."""
+        outputs = getattr(self.backend, "tool_outputs", [False, False])
+        return bool(outputs[index])
+
+    def program_message(self, kind: str, text: str) -> None:
+        """Record a ``textmsg``/``popup`` of the running program."""
+        if kind == "popup":
+            self.popup_is_open = True
+        self._message(kind, text)
+
+    def set_watchdog(self, variable: str, min_frequency_hz: float, action: str) -> None:
+        """``rtde_set_watchdog``: arm (or with ``ignore``, disarm) the RTDE input watchdog."""
+        if action == "ignore" or min_frequency_hz <= 0:
+            self.watchdog = None
+            return
+        self.watchdog = Watchdog(variable, min_frequency_hz, action, self.time_s)
+
+    def popup_open(self) -> bool:
+        """Whether a popup waits for ``close popup``."""
+        return self.popup_is_open
+
+    def close_popup(self) -> None:
+        """Dashboard ``close popup``."""
+        with self.lock:
+            self.popup_is_open = False
+
     # ------------------------------------------------------------------ programs
 
     def load_program(self, text: str, source: str) -> bool:
-        """Take a program from the secondary interface; start it if it is ours.
+        """Take a program from a script interface: compile it, and start it if the arm may move.
 
-        Returns whether it is running. Anything that is not the project's control
-        program is logged as unsupported and not run (never silently taken as done).
+        Returns whether it is running. A program that does not compile is reported and
+        not run; the one running goes on.
         """
-        params = parse_control_script(text)
         with self.lock:
-            if params is None and _is_stop_program(text):
-                self._stop_program(f"stop program from {source}")
-                self.backend.set_velocity_target((0.0,) * 6, PROGRAM_STOP_DECEL_RAD_S2)
-                self._event(f"stop program from {source}: joints stopped")
-                self.stop_programs += 1
-                return False
-            if params is None:
-                first = text.strip().splitlines()[0] if text.strip() else "(empty)"
-                self._unsupported(f"program from {source} not supported, not run: {first[:80]!r}")
+            if self._kinematics is None:
+                self._kinematics = Kinematics()
+            try:
+                program = RunningProgram(text, self, self._kinematics, self._motions, self._program_ended)
+            except URScriptSyntaxError as error:
+                kind = "Compile error" if "not defined" in error.message or "defined twice" in error.message \
+                    else "Syntax error"
+                where = f" on line {error.line}" if error.line else ""
+                self._message("error", f"{kind}{where}: {error.message} (program from {source}, not run)",
+                              error.line)
+                self.unsupported.append(f"program from {source} did not compile: {error}")
                 return False
             self._stop_program("replaced by a new program")
             self.loaded_script = text
+            self.loaded_name = program.name
+            self._pending = program
             if not self._can_move():
-                self._event(f"program loaded, not started: {self._why_not_movable()}")
+                self._event(f"program {program.name} loaded, not started: {self._why_not_movable()}")
                 return False
             self._start()
             return True
 
-    def _start(self) -> None:
-        parsed = parse_control_script(self.loaded_script or "")
-        if parsed is None:  # only recognised programs are ever loaded
-            return
-        self.program = ControlProgram(parsed, self.registers, self.backend, self.time_s, self._watchdog_stop)
-        self.runtime_state = RuntimeState.PLAYING
-        self._event(f"program {self.program.name} started")
+    _pending: RunningProgram | None = None
 
-    def _watchdog_stop(self, reason: str) -> None:
-        self._stop_program(reason)
+    def _start(self) -> None:
+        program = self._pending
+        if program is None or program.finished:
+            if self.loaded_script is None:
+                return
+            assert self._kinematics is not None
+            program = RunningProgram(self.loaded_script, self, self._kinematics, self._motions,
+                                     self._program_ended)
+        self._pending = None
+        self.program = program
+        self.watchdog = None
+        self.runtime_state = RuntimeState.PLAYING
+        self.programs_started[program.name] += 1
+        self._event(f"program {program.name} started")
+
+    def _program_ended(self, error: URScriptError | None) -> None:
+        # called from inside the program's step (under the lock)
+        program = self.program
+        if program is None:
+            return
+        if error is not None:
+            where = f" on line {error.line}" if error.line else ""
+            self._message("error", f"Runtime error{where}: {error.message} (program {program.name} stopped)",
+                          error.line)
+            self._motions.stop(PROGRAM_STOP_DECEL_RAD_S2)
+        else:
+            self._event(f"program {program.name} finished")
+        self._to_close.append(program)
+        self.program = None
+        self.watchdog = None
+        self.runtime_state = RuntimeState.STOPPED
 
     def _stop_program(self, reason: str) -> None:
-        if self.program is None:
+        program = self.program
+        if program is None:
             return
-        self.backend.set_velocity_target((0.0,) * 6, PROGRAM_STOP_DECEL_RAD_S2)
-        self._event(f"program {self.program.name} stopped: {reason}")
+        program.stop()
+        self._to_close.append(program)
+        self._motions.stop(PROGRAM_STOP_DECEL_RAD_S2)
+        self._event(f"program {program.name} stopped: {reason}")
         self.program = None
+        self.watchdog = None
         self.runtime_state = RuntimeState.STOPPED
 
     # ------------------------------------------------------------------ dashboard actions
@@ -162,13 +298,24 @@ class MockController:
             if self.loaded_script is None or not self._can_move():
                 return False
             if self.program is not None and self.runtime_state == RuntimeState.PAUSED:
-                self.program.resume(self.time_s)
                 self.runtime_state = RuntimeState.PLAYING
+                if self.watchdog is not None:
+                    self.watchdog.armed_s = self.time_s
                 self._event("program resumed")
                 return True
             if self.program is not None:
                 return True
             self._start()
+            return True
+
+    def pause(self) -> bool:
+        """Pause the running program (the arm stops); False if none runs."""
+        with self.lock:
+            if self.program is None or self.runtime_state != RuntimeState.PLAYING:
+                return False
+            self.runtime_state = RuntimeState.PAUSED
+            self._motions.stop(PROGRAM_STOP_DECEL_RAD_S2)
+            self._event("program paused")
             return True
 
     def stop(self) -> bool:
@@ -200,7 +347,7 @@ class MockController:
     def program_state(self) -> str:
         """Dashboard ``programState`` answer: ``STATE name``."""
         with self.lock:
-            name = "vscbf_control" if self.loaded_script is not None else "<unnamed>"
+            name = self.loaded_name or "<unnamed>"
             return f"{RuntimeState(self.runtime_state).name} {name}"
 
     # ------------------------------------------------------------------ the motion loop
@@ -209,17 +356,42 @@ class MockController:
         """Advance one period: run the program, step the backend, report."""
         with self.lock:
             dt = self.period_s
-            if self.program is not None and self.runtime_state == RuntimeState.PLAYING:
-                if self._can_move():
-                    self.program.tick(self.time_s, dt)
-                else:
+            for done in self._to_close:
+                done.close()
+            self._to_close.clear()
+            program = self.program
+            if program is not None and self.runtime_state == RuntimeState.PLAYING:
+                if not self._can_move():
                     self._stop_program(self._why_not_movable())
+                elif not self._watchdog_fired():
+                    program.step()
+                    self.step_costs_s.append(program.last_step_s)
+            elif program is None:
+                self._motions.step()  # no program: the arm comes to rest
             state = self.backend.step(dt)
             if state.limit_violation and self.safety_mode == SafetyMode.NORMAL:
                 self.trigger_protective_stop(state.limit_violation)
             self.ticks += 1
             self.time_s = self.ticks * dt
             return Snapshot(self.time_s, self._outputs())
+
+    def _watchdog_fired(self) -> bool:
+        w = self.watchdog
+        if w is None:
+            return False
+        last = max(self.registers.input_updated_s.get(w.variable, -1.0), w.armed_s)
+        if self.time_s - last <= 1.0 / w.min_hz:
+            return False
+        reason = (
+            f"RTDE watchdog: {w.variable} not updated for {(self.time_s - last) * 1e3:.0f} ms"
+            f" (min {w.min_hz:g} Hz)"
+        )
+        self._message("error", reason)
+        if w.action == "stop":
+            self._stop_program(reason)
+        else:
+            self.pause()
+        return True
 
     def _outputs(self) -> dict[str, Value]:
         state = self.backend.state()
@@ -235,6 +407,8 @@ class MockController:
         outputs = getattr(self.backend, "tool_outputs", [False, False])
         for i, on in enumerate(outputs):
             tool_bits |= int(bool(on)) << (_TOOL_OUTPUT_BIT0 + i)
+        for i, on in enumerate(self.digital_outputs[:16]):
+            tool_bits |= int(on) << i
         joint_mode = _JOINT_RUNNING if running else _JOINT_IDLE if powered else _JOINT_POWER_OFF
         values: dict[str, Value] = {
             "timestamp": self.time_s,
@@ -279,6 +453,16 @@ class MockController:
             f"robot_mode {RobotMode(self.robot_mode).name}, safety_mode {SafetyMode(self.safety_mode).name}"
         )
 
+    def _message(self, kind: str, text: str, line: int = 0) -> None:
+        message = ProgramMessage(self.time_s, kind, text, line)
+        (_log.warning if kind == "error" else _log.info)("mock controller %s: %s", kind, text)
+        self.messages.append(message)
+        for listener in list(self.message_listeners):
+            try:
+                listener(message)
+            except Exception:  # a listener must not break the controller
+                _log.exception("program message listener failed")
+
     def _event(self, message: str) -> None:
         _log.info("mock controller: %s", message)
         self.events.append(message)
@@ -286,12 +470,3 @@ class MockController:
     def _unsupported(self, message: str) -> None:
         _log.warning("mock controller: %s", message)
         self.unsupported.append(message)
-
-
-def _is_stop_program(text: str) -> bool:
-    """A program that only stops the joints: ``def <name>():`` then ``stopj(a)`` and ``end``."""
-    lines = [ln.strip() for ln in text.strip().splitlines() if ln.strip()]
-    return (
-        len(lines) == 3 and lines[0].startswith("def ") and lines[0].endswith("():")
-        and lines[1].startswith("stopj(") and lines[1].endswith(")") and lines[2] == "end"
-    )

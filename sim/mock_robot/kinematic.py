@@ -44,6 +44,7 @@ class KinematicBackend(RobotBackend):
         limits = np.array(position_limits_rad, dtype=float)
         self._q_min, self._q_max = limits[:, 0], limits[:, 1]
         self.tool_outputs = [False, False]
+        self._position_qd: np.ndarray | None = None
         self._state = self._make_state("")
 
     @property
@@ -51,27 +52,53 @@ class KinematicBackend(RobotBackend):
         """Tool digital output 0, which drives the gripper."""
         return self.tool_outputs[0]
 
-    def set_velocity_target(self, qd_rad_s: Sequence[float], accel_rad_s2: float) -> None:
+    def set_velocity_target(self, qd_rad_s: Sequence[float] | np.ndarray, accel_rad_s2: float) -> None:
         """Aim at ``qd`` [rad/s], clamped to the speed limits, slewing at ``accel`` [rad/s²]."""
+        self._position_qd = None
         self._target_qd, self._accel = velocity_target(
             qd_rad_s, accel_rad_s2, self._speed_limits, self._max_accel
         )
 
+    def set_position_target(self, q_rad: Sequence[float] | np.ndarray, dt_s: float) -> None:
+        """Reach ``q`` [rad] at the end of the next step (speeds clamped to the limits)."""
+        target = np.array(q_rad, dtype=float)
+        if target.shape != (6,) or not np.all(np.isfinite(target)) or dt_s <= 0:
+            self.hold()
+            return
+        qd = np.clip((target - self._q) / dt_s, -self._speed_limits, self._speed_limits)
+        self._position_qd = qd
+
+    def hold(self) -> None:
+        """Stand still where the joints are."""
+        self._qd = np.zeros(6)
+        self._target_qd = np.zeros(6)
+        self._position_qd = None
+
     def halt(self) -> None:
         """Stop at once."""
+        self._position_qd = None
         self._qd = np.zeros(6)
         self._target_qd = np.zeros(6)
         self._state = self._make_state("")
 
     def step(self, dt_s: float) -> BackendState:
-        """Slew the speeds (leading axis), integrate the positions, enforce the limits."""
-        dv = self._target_qd - self._qd
-        largest = float(np.max(np.abs(dv)))
-        max_dv = self._accel * dt_s
-        if largest > max_dv:
-            dv *= max_dv / largest
-        qd_new = self._qd + dv
-        q_new = self._q + 0.5 * (self._qd + qd_new) * dt_s
+        """Slew the speeds (leading axis), integrate the positions, enforce the limits.
+
+        A position target (:meth:`set_position_target`) is reached exactly in the step.
+        """
+        if self._position_qd is not None:
+            qd_new = self._position_qd
+            self._target_qd = qd_new
+            self._position_qd = None
+            q_new = self._q + qd_new * dt_s
+        else:
+            dv = self._target_qd - self._qd
+            largest = float(np.max(np.abs(dv)))
+            max_dv = self._accel * dt_s
+            if largest > max_dv:
+                dv *= max_dv / largest
+            qd_new = self._qd + dv
+            q_new = self._q + 0.5 * (self._qd + qd_new) * dt_s
         violation = ""
         below, above = q_new < self._q_min, q_new > self._q_max
         if np.any(below | above):

@@ -42,6 +42,8 @@ from sim.scene import ARM_JOINTS, SceneSpec, Simulation, load_scene
 DEFAULT_LIMIT_MARGIN_RAD = 0.01
 #: a joint moving slower than this does not count as moving outwards [rad/s]
 _MOVING_RAD_S = 1e-3
+#: an acceleration that reaches any commanded speed within one physics step [rad/s²]
+_INSTANT_RAD_S2 = 1e9
 #: MuJoCo's warnings that mean it found the state unusable and reset it
 _DIVERGENCE_WARNINGS = np.array(
     [
@@ -143,12 +145,34 @@ class MuJoCoBackend(RobotBackend):
 
     # ------------------------------------------------------------------ RobotBackend
 
-    def set_velocity_target(self, qd_rad_s: Sequence[float], accel_rad_s2: float) -> None:
+    def set_velocity_target(self, qd_rad_s: Sequence[float] | np.ndarray, accel_rad_s2: float) -> None:
         """Aim at ``qd`` [rad/s], clamped to the speed limits, ramping at ``accel`` [rad/s²]."""
         target, accel = velocity_target(qd_rad_s, accel_rad_s2, self._speed_limits, self._max_accel)
         with self.lock:
             self._target_qd = target
             self._sim.speedj(target, accel)
+
+    def set_position_target(self, q_rad: Sequence[float] | np.ndarray, dt_s: float) -> None:
+        """Move the servos' position reference to ``q`` [rad] over the next ``dt_s`` [s].
+
+        The reference (the actuators' activation) integrates the velocity command, so a
+        command of (q − reference) / dt, set at once, lands it on ``q`` after the step.
+        """
+        target = np.array(q_rad, dtype=float)
+        if target.shape != (6,) or not np.all(np.isfinite(target)) or dt_s <= 0:
+            self.hold()
+            return
+        with self.lock:
+            reference = self._sim.data.act[self._actadr]
+            qd = np.clip((target - reference) / dt_s, -self._speed_limits, self._speed_limits)
+            self._target_qd = qd
+            self._sim.speedj(qd, _INSTANT_RAD_S2)
+
+    def hold(self) -> None:
+        """Stop the reference where it is: zero velocity command at once."""
+        with self.lock:
+            self._target_qd = np.zeros(6)
+            self._sim.speedj(self._target_qd, _INSTANT_RAD_S2)
 
     def halt(self) -> None:
         """Stop at once where the arm is: no velocity, no command, the servo holds this pose."""
