@@ -74,7 +74,10 @@ class RobotBackend(abc.ABC):
 
 
 def velocity_target(
-    qd_rad_s: Sequence[float] | np.ndarray, accel_rad_s2: float, speed_limits_rad_s: np.ndarray, max_accel_rad_s2: float
+    qd_rad_s: Sequence[float] | np.ndarray,
+    accel_rad_s2: float,
+    speed_limits_rad_s: np.ndarray,
+    max_accel_rad_s2: float,
 ) -> tuple[np.ndarray, float]:
     """A commanded joint velocity made safe for a backend: (target [rad/s], accel [rad/s²]).
 

@@ -201,16 +201,19 @@ class MockController:
         with self.lock:
             if self._kinematics is None:
                 self._kinematics = Kinematics()
-            try:
-                program = RunningProgram(text, self, self._kinematics, self._motions, self._program_ended)
-            except URScriptSyntaxError as error:
-                kind = "Compile error" if "not defined" in error.message or "defined twice" in error.message \
-                    else "Syntax error"
-                where = f" on line {error.line}" if error.line else ""
+        try:
+            # compiled outside the lock: a long program must not hold up the motion loop
+            program = RunningProgram(text, self, self._kinematics, self._motions, self._program_ended)
+        except URScriptSyntaxError as error:
+            compile_error = "not defined" in error.message or "defined twice" in error.message
+            kind = "Compile error" if compile_error else "Syntax error"
+            where = f" on line {error.line}" if error.line else ""
+            with self.lock:
                 self._message("error", f"{kind}{where}: {error.message} (program from {source}, not run)",
                               error.line)
                 self.unsupported.append(f"program from {source} did not compile: {error}")
-                return False
+            return False
+        with self.lock:
             self._stop_program("replaced by a new program")
             self.loaded_script = text
             self.loaded_name = program.name
@@ -344,6 +347,15 @@ class MockController:
             self._event("protective stop unlocked")
             return True
 
+    def restart_safety(self) -> None:
+        """Dashboard ``restart safety``: safety back to normal, the arm powered off."""
+        with self.lock:
+            self._stop_program("safety restart")
+            self.backend.halt()
+            self.safety_mode = SafetyMode.NORMAL
+            self.robot_mode = RobotMode.POWER_OFF
+            self._event("safety restarted")
+
     def program_state(self) -> str:
         """Dashboard ``programState`` answer: ``STATE name``."""
         with self.lock:
@@ -455,7 +467,8 @@ class MockController:
 
     def _message(self, kind: str, text: str, line: int = 0) -> None:
         message = ProgramMessage(self.time_s, kind, text, line)
-        (_log.warning if kind == "error" else _log.info)("mock controller %s: %s", kind, text)
+        level = logging.WARNING if kind == "error" else logging.DEBUG if kind == "textmsg" else logging.INFO
+        _log.log(level, "mock controller %s: %s", kind, text)
         self.messages.append(message)
         for listener in list(self.message_listeners):
             try:

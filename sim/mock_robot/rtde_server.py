@@ -58,7 +58,9 @@ class _Session:
     closed: bool = False
     outputs: dict[int, _OutputRecipe] = field(default_factory=dict)
     inputs: dict[int, Recipe] = field(default_factory=dict)
-    next_recipe_id: int = 1
+    # the controller numbers output and input recipes apart, each from 1
+    next_output_id: int = 1
+    next_input_id: int = 1
 
     def send(self, data: bytes) -> None:
         with self.send_lock:
@@ -183,9 +185,11 @@ class RTDEServer(ThreadedTCPServer):
 
     def _handle(self, session: _Session, packet: Packet) -> None:
         kind = packet.type
+        if kind != PacketType.DATA_PACKAGE:
+            _log.debug("rtde: %s sent %s (%d bytes)", session.name, packet.name, len(packet.payload))
         if kind == PacketType.REQUEST_PROTOCOL_VERSION:
             version = protocol.decode_request_protocol_version(packet)
-            accepted = version == protocol.PROTOCOL_VERSION
+            accepted = version in (1, protocol.PROTOCOL_VERSION)
             if accepted:
                 session.protocol_version = version
             session.send(protocol.encode_accepted(kind, accepted))
@@ -207,8 +211,9 @@ class RTDEServer(ThreadedTCPServer):
                     f"data package for input recipe {protocol.data_recipe_id(packet)},"
                     f" which this client has not set up (known: {sorted(session.inputs) or 'none'})"
                 )
-            if session.started:
-                self.controller.write_inputs(recipe.decode(packet))
+            # applied whether or not the client started synchronising: a client that only
+            # writes (ur_rtde's RTDEIOInterface) never sends START
+            self.controller.write_inputs(recipe.decode(packet))
         elif kind == PacketType.TEXT_MESSAGE:
             msg = protocol.decode_text_message(packet)
             _log.info("rtde: message from %s (%s): %s", session.name, msg.source, msg.message)
@@ -228,7 +233,7 @@ class RTDEServer(ThreadedTCPServer):
             NOT_FOUND not in types
             and 0 < request.frequency_hz <= max_hz
             and not session.started
-            and session.next_recipe_id < 256
+            and session.next_output_id < 256
         )
         if not ok:
             _log.info(
@@ -239,8 +244,8 @@ class RTDEServer(ThreadedTCPServer):
                 session.started,
             )
             return SetupReply(INVALID_RECIPE_ID, types)
-        recipe_id = session.next_recipe_id
-        session.next_recipe_id += 1
+        recipe_id = session.next_output_id
+        session.next_output_id += 1
         session.outputs[recipe_id] = _OutputRecipe(
             Recipe(recipe_id, request.names, types), 1.0 / request.frequency_hz
         )
@@ -255,12 +260,12 @@ class RTDEServer(ThreadedTCPServer):
                 else protocol.input_type(n)
                 for n in names
             )
-            if NOT_FOUND in types or IN_USE in types or session.started or session.next_recipe_id >= 256:
+            if NOT_FOUND in types or IN_USE in types or session.started or session.next_input_id >= 256:
                 return SetupReply(INVALID_RECIPE_ID, types)
             for name in names:
                 self._owners[name] = session
-        recipe_id = session.next_recipe_id
-        session.next_recipe_id += 1
+        recipe_id = session.next_input_id
+        session.next_input_id += 1
         session.inputs[recipe_id] = Recipe(recipe_id, names, types)
         return SetupReply(recipe_id, types)
 
