@@ -133,7 +133,8 @@ class DashboardServer(ThreadedTCPServer):
         if lower == "play":
             return "Starting program" if c.play() else "Failed to execute: play"
         if lower == "stop":
-            return "Stopped" if c.stop() else "Failed to execute: stop"
+            c.stop()  # nothing running is stopped as well (ur_rtde stops after its script ended)
+            return "Stopped"
         if lower == "pause":
             return "Pausing program" if c.pause() else "Failed to execute: pause"
         if lower == "unlock protective stop":
