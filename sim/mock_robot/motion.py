@@ -29,7 +29,7 @@ import numpy as np
 import pinocchio as pin
 
 from sim.mock_robot.backend import BackendState, RobotBackend
-from vscbf_service.kinematics import UR3Kinematics
+from vscbf_service.control.kinematics import UR3Kinematics
 
 #: a joint slower than this counts as at rest [rad/s]
 REST_RAD_S = 1e-3
