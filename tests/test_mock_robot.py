@@ -512,12 +512,13 @@ def test_dashboard_commands():
             assert ask("brake release") == "Brake releasing"
             assert ask("robotmode") == "Robotmode: RUNNING"
             assert ask("programState") == "STOPPED <unnamed>"
+            assert ask("stop") == "Failed to execute: stop"  # nothing to stop
             send_script(HOST, render_control_script(ControlScriptParams()), r.secondary_port)
             assert _wait(lambda: r.controller.program is not None)
             assert ask("programState") == "PLAYING vscbf_control"
             assert ask("stop") == "Stopped"
             assert ask("programState") == "STOPPED vscbf_control"
-            assert ask("stop") == "Failed to execute: stop"
+            assert ask("stop") == "Stopped"  # a stopped program stops again (ur_rtde relies on it)
             r.controller.trigger_protective_stop()
             assert ask("safetymode") == "Safetymode: PROTECTIVE_STOP"
             assert ask("close safety popup") == "closing safety popup"

@@ -10,12 +10,15 @@ keep the interpreter lock while they wait for the controller).
 
 from __future__ import annotations
 
+import ctypes
 import math
+import signal
 import socket
 import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from typing import IO
 
 import numpy as np
 import pytest
@@ -31,14 +34,22 @@ rtde_io = pytest.importorskip("rtde_io")
 dashboard_client = pytest.importorskip("dashboard_client")
 
 HOST = "127.0.0.1"
+_PR_SET_PDEATHSIG = 1
 
 
-def _start_mock(net: netns.PrivateNetwork, *extra: str) -> subprocess.Popen[bytes]:
+def _die_with_parent() -> None:
+    # the mock gets SIGTERM when the test process dies (a crash in ur_rtde's C++ included)
+    ctypes.CDLL(None).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def _start_mock(net: netns.PrivateNetwork, log: IO[bytes], *extra: str) -> subprocess.Popen[bytes]:
+    # the log goes to a file: a pipe nobody reads would fill and stall the mock's loop
     with net.inside():
         proc = subprocess.Popen(
             [sys.executable, "-m", "sim.mock_robot", "--start-running", *extra],
             stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
+            stderr=log,
+            preexec_fn=_die_with_parent,
         )
         deadline = time.monotonic() + 60.0
         while True:
@@ -49,15 +60,17 @@ def _start_mock(net: netns.PrivateNetwork, *extra: str) -> subprocess.Popen[byte
             except OSError:
                 if proc.poll() is not None or time.monotonic() > deadline:
                     proc.kill()
-                    raise RuntimeError(f"the mock did not start: {proc.stderr.read().decode()[-2000:]}")  # type: ignore[union-attr]
+                    log.seek(0)
+                    raise RuntimeError(f"the mock did not start: {log.read().decode()[-2000:]}")
                 time.sleep(0.05)
     return proc
 
 
 @pytest.fixture(scope="module")
-def net() -> Iterator[netns.PrivateNetwork]:
+def net(tmp_path_factory: pytest.TempPathFactory) -> Iterator[netns.PrivateNetwork]:
     network = netns.PrivateNetwork()
-    proc = _start_mock(network)
+    log = (tmp_path_factory.mktemp("mock") / "mock.log").open("w+b")
+    proc = _start_mock(network, log)
     yield network
     proc.terminate()
     try:
@@ -65,6 +78,7 @@ def net() -> Iterator[netns.PrivateNetwork]:
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
+    log.close()
     network.close()
 
 
@@ -185,10 +199,15 @@ def test_servoj_stream_at_500_hz_tracks_a_sine_for_2_s(rtde_c, rtde_r):
         rtde_c.waitPeriod(t_start)
     assert rtde_c.servoStop(5.0)
     commanded_a, actual_a = np.array(commanded), np.array(actual)
-    # the arm follows the command a few periods behind (the RTDE round trip)
-    errors = [np.max(np.abs(actual_a[k + 50 :] - commanded_a[50 : len(commanded_a) - k])) for k in range(15)]
-    assert min(errors) < 0.1 * amplitude
-    assert np.ptp(actual_a) == pytest.approx(np.ptp(commanded_a), rel=0.1)
+    # the arm follows the command some periods behind (the RTDE round trip, the arm's
+    # response); on a loaded machine a late tick of the mock's loop adds a short burst of
+    # error, so the typical and the 90th-percentile error at the best lag are asserted
+    lags = range(40)
+    errors = [np.abs(actual_a[k + 100 :] - commanded_a[100 : len(commanded_a) - k]) for k in lags]
+    best = min(lags, key=lambda k: float(np.median(errors[k])))
+    assert np.median(errors[best]) < 0.03 * amplitude
+    assert np.percentile(errors[best], 90) < 0.1 * amplitude
+    assert np.ptp(actual_a) == pytest.approx(np.ptp(commanded_a), rel=0.05)
 
 
 def test_stopj_stops_an_asynchronous_move(rtde_c, rtde_r):
@@ -246,25 +265,28 @@ def test_dashboard_client_calls_that_ur_rtde_makes():
 
 def test_is_program_running_disconnect_and_reconnect(rtde_c, rtde_r):
     c = rtde_c  # a second control interface would find the input registers IN_USE
-    if True:
-        assert c.isProgramRunning()
-        c.disconnect()
-        assert not c.isConnected()
-        assert c.reconnect()
-        assert c.isConnected()
-        deadline = time.monotonic() + 5.0
-        while not c.isProgramRunning() and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert c.isProgramRunning()
-        q = list(rtde_r.getActualQ())
-        q[5] += 0.1
-        assert c.moveJ(q, 1.0, 1.0)
-        c.stopScript()
-        deadline = time.monotonic() + 2.0
-        while c.isProgramRunning() and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert not c.isProgramRunning()
-        assert c.reconnect()  # uploads the script again, for the tests after this one
+    assert c.isProgramRunning()
+    c.disconnect()
+    assert not c.isConnected()
+    assert c.reconnect()  # finds its script still running and goes on with it
+    assert c.isConnected() and c.isProgramRunning()
+    q = list(rtde_r.getActualQ())
+    q[5] += 0.1
+    assert c.moveJ(q, 1.0, 1.0)
+    assert abs(rtde_r.getActualQ()[5] - q[5]) < 1e-3
+    c.stopScript()  # the script ends: the controller's program stops
+    deadline = time.monotonic() + 2.0
+    while c.isProgramRunning() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert not c.isProgramRunning()
+    assert rtde_r.getRuntimeState() == 1  # STOPPED
+    # ur_rtde's reconnect() does not disconnect first (a connected interface would end in
+    # two receive threads on one socket): disconnect, then reconnect uploads the script again
+    c.disconnect()
+    assert c.reconnect()
+    assert c.isProgramRunning()
+    q[5] -= 0.1
+    assert c.moveJ(q, 1.0, 1.0)  # for the tests after this one: the script runs again
 
 
 def test_receive_interface_streams_every_getter_at_500_hz(rtde_r):

@@ -133,8 +133,11 @@ class DashboardServer(ThreadedTCPServer):
         if lower == "play":
             return "Starting program" if c.play() else "Failed to execute: play"
         if lower == "stop":
-            c.stop()  # nothing running is stopped as well (ur_rtde stops after its script ended)
-            return "Stopped"
+            # a stopped program stops again ("Stopped"): ur_rtde's reconnect stops its script
+            # and then the program through here, and throws on any other reply
+            if c.stop() or c.loaded_script is not None:
+                return "Stopped"
+            return "Failed to execute: stop"
         if lower == "pause":
             return "Pausing program" if c.pause() else "Failed to execute: pause"
         if lower == "unlock protective stop":
