@@ -15,9 +15,12 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import Counter, deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+
+import numpy as np
 
 from drivers.robot import RobotMode, RuntimeState, SafetyMode, SafetyStatusBit
 from drivers.rtde.protocol import ControllerVersion, Value
@@ -34,6 +37,13 @@ CB3_VERSION = ControllerVersion(3, 15, 7, 106331)
 PROGRAM_STOP_DECEL_RAD_S2 = 10.0
 _JOINT_RUNNING, _JOINT_IDLE, _JOINT_POWER_OFF = 253, 255, 239
 _TOOL_OUTPUT_BIT0 = 16  # tool outputs are bits 16-17 of actual_digital_output_bits
+# the register variables' names, made once (the outputs are assembled every tick)
+_INT_OUT = tuple(f"output_int_register_{i}" for i in range(48))
+_DOUBLE_OUT = tuple(f"output_double_register_{i}" for i in range(48))
+_INT_IN = tuple(f"input_int_register_{i}" for i in range(48))
+_DOUBLE_IN = tuple(f"input_double_register_{i}" for i in range(48))
+_BIT_OUT = tuple(f"output_bit_register_{i}" for i in range(64, 128))
+_BIT_IN = tuple(f"input_bit_register_{i}" for i in range(64, 128))
 
 
 @dataclass(frozen=True)
@@ -98,6 +108,12 @@ class MockController:
         self.speed_slider_fraction = 1.0
         self.popup_is_open = False
         self.watchdog: Watchdog | None = None
+        #: standard analog outputs 0 and 1 as RTDE inputs set them [A or V]
+        self.analog_outputs = [0.0, 0.0]
+        #: ``external_force_torque`` as an RTDE client last wrote it [N, Nm]
+        self.external_force_torque: tuple[float, ...] = (0.0,) * 6
+        #: the cost of the last tick's program and motion step [s]
+        self.last_tick_s = 0.0
         #: interpreter cost of the recent steps [s] (threads and motion, not the physics)
         self.step_costs_s: deque[float] = deque(maxlen=100_000)
         self._kinematics: Kinematics | None = None
@@ -136,6 +152,13 @@ class MockController:
                     for i in range(8):
                         if mask >> i & 1:
                             self.digital_outputs[first + i] = bool(bits >> i & 1)
+            analog_mask = int(values.get("standard_analog_output_mask", 0))  # type: ignore[arg-type]
+            for i in (0, 1):
+                name = f"standard_analog_output_{i}"
+                if name in values and analog_mask >> i & 1:
+                    self.analog_outputs[i] = float(values[name])  # type: ignore[arg-type]
+            if "external_force_torque" in values:
+                self.external_force_torque = tuple(float(v) for v in values["external_force_torque"])  # type: ignore[union-attr]
             if "tool_digital_output" in values:
                 # the tool outputs an RTDE client sets directly: the bits its mask selects
                 bits = int(values["tool_digital_output"])  # type: ignore[arg-type]
@@ -367,6 +390,7 @@ class MockController:
     def tick(self) -> Snapshot:
         """Advance one period: run the program, step the backend, report."""
         with self.lock:
+            started = time.perf_counter()
             dt = self.period_s
             for done in self._to_close:
                 done.close()
@@ -380,6 +404,7 @@ class MockController:
                     self.step_costs_s.append(program.last_step_s)
             elif program is None:
                 self._motions.step()  # no program: the arm comes to rest
+            self.last_tick_s = time.perf_counter() - started
             state = self.backend.step(dt)
             if state.limit_violation and self.safety_mode == SafetyMode.NORMAL:
                 self.trigger_protective_stop(state.limit_violation)
@@ -422,35 +447,58 @@ class MockController:
         for i, on in enumerate(self.digital_outputs[:16]):
             tool_bits |= int(on) << i
         joint_mode = _JOINT_RUNNING if running else _JOINT_IDLE if powered else _JOINT_POWER_OFF
+        kin = self._output_kinematics()
+        actual_twist = kin.jacobian_base(state.q_rad) @ np.asarray(state.qd_rad_s)
+        target_twist = kin.jacobian_base(state.target_q_rad) @ np.asarray(state.target_qd_rad_s)
         values: dict[str, Value] = {
             "timestamp": self.time_s,
+            "control_step": self.ticks,
             "actual_q": state.q_rad,
             "actual_qd": state.qd_rad_s,
             "target_q": state.target_q_rad,
             "target_qd": state.target_qd_rad_s,
             "actual_TCP_pose": state.tcp_pose,
-            "target_TCP_pose": state.tcp_pose,
+            "target_TCP_pose": tuple(kin.pose(state.target_q_rad)),
+            "actual_TCP_speed": tuple(actual_twist.tolist()),
+            "target_TCP_speed": tuple(target_twist.tolist()),
             "robot_mode": int(self.robot_mode),
             "safety_mode": int(self.safety_mode),
             "safety_status": int(self.safety_mode),
             "safety_status_bits": safety_bits,
             "robot_status_bits": int(powered) | (int(self.program is not None) << 1),
             "runtime_state": int(self.runtime_state),
-            "speed_scaling": 1.0 if running else 0.0,
-            "target_speed_fraction": 1.0,
+            "speed_scaling": self.speed_slider_fraction if running else 0.0,
+            "target_speed_fraction": self.speed_slider_fraction,
             "joint_mode": (joint_mode,) * 6,
             "joint_temperatures": (25.0,) * 6,
             "actual_main_voltage": 48.0,
             "actual_robot_voltage": 48.0 if powered else 0.0,
             "actual_digital_output_bits": tool_bits,
-            "actual_execution_time": 0.1,
+            "actual_configurable_digital_output_bits": tool_bits >> 8 & 0xFF,
+            # the controller's real-time thread: the cost of the last step and its period [ms]
+            "actual_execution_time": self.last_tick_s * 1e3,
+            "target_execution_time": self.period_s * 1e3,
+            "standard_analog_output0": self.analog_outputs[0],
+            "standard_analog_output1": self.analog_outputs[1],
+            "output_bit_registers0_to_31": _bits(regs.bit_out[0:32]),
+            "output_bit_registers32_to_63": _bits(regs.bit_out[32:64]),
+            "input_bit_registers0_to_31": _bits(regs.bit_in[0:32]),
+            "input_bit_registers32_to_63": _bits(regs.bit_in[32:64]),
+            "speed_slider_fraction": self.speed_slider_fraction,
+            "external_force_torque": self.external_force_torque,
         }
-        for i in range(48):
-            values[f"output_int_register_{i}"] = regs.int_out[i]
-            values[f"output_double_register_{i}"] = regs.double_out[i]
-            values[f"input_int_register_{i}"] = regs.int_in[i]
-            values[f"input_double_register_{i}"] = regs.double_in[i]
+        values.update(zip(_INT_OUT, regs.int_out, strict=True))
+        values.update(zip(_DOUBLE_OUT, regs.double_out, strict=True))
+        values.update(zip(_INT_IN, regs.int_in, strict=True))
+        values.update(zip(_DOUBLE_IN, regs.double_in, strict=True))
+        values.update(zip(_BIT_OUT, regs.bit_out[64:], strict=True))
+        values.update(zip(_BIT_IN, regs.bit_in[64:], strict=True))
         return values
+
+    def _output_kinematics(self) -> Kinematics:
+        if self._kinematics is None:
+            self._kinematics = Kinematics()
+        return self._kinematics
 
     # ------------------------------------------------------------------ helpers
 
@@ -483,3 +531,8 @@ class MockController:
     def _unsupported(self, message: str) -> None:
         _log.warning("mock controller: %s", message)
         self.unsupported.append(message)
+
+
+def _bits(flags: list[bool]) -> int:
+    """Flags as the bits of an integer, flag 0 the lowest bit."""
+    return sum(1 << i for i, on in enumerate(flags) if on)
