@@ -5,7 +5,9 @@ types for every variable (``NOT_FOUND`` for unknown names), ``IN_USE`` for an in
 that another client holds, data packages at each output recipe's frequency from the
 moment the start reply went out, and several clients at once. A malformed packet
 gets an exception text message and closes that client only. A client that stops
-reading is dropped, as the real controller does.
+reading is dropped once its send buffer (:data:`SEND_BUFFER_BYTES`) is full, as the
+real controller does, and never receives a stale backlog. Idle connections cannot lock
+out a new client (:class:`~sim.mock_robot.tcp.ThreadedTCPServer`).
 """
 
 from __future__ import annotations
@@ -39,6 +41,10 @@ from vscbf_service.errors import ProtocolError
 
 _log = logging.getLogger(__name__)
 _SOURCE = "RTDE"
+#: the kernel send buffer of a client's connection [bytes] (the kernel doubles it): a
+#: client that stops reading is dropped once this much is queued, instead of being
+#: handed a backlog of stale packages (loopback autotuning grows it to megabytes)
+SEND_BUFFER_BYTES = 64 * 1024
 
 
 @dataclass
@@ -117,6 +123,11 @@ class RTDEServer(ThreadedTCPServer):
         except (OSError, ValueError) as error:  # ValueError: closed by its handler meanwhile
             self._drop(session, f"send failed: {error}")
 
+    def busy(self, sock: socket.socket) -> bool:
+        """A client that streams is active although it only reads."""
+        with self._lock:
+            return any(s.sock is sock and s.started and not s.closed for s in self._sessions)
+
     def drop_clients(self, reason: str = "dropped on request") -> int:
         """Cut every client's connection (a pulled cable, a controller reboot); how many."""
         with self._lock:
@@ -137,6 +148,7 @@ class RTDEServer(ThreadedTCPServer):
 
     def serve(self, sock: socket.socket, addr: tuple[str, int]) -> None:
         """Answer one client's requests until it leaves."""
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
         session = _Session(sock, f"{addr[0]}:{addr[1]}")
         with self._lock:
             self._sessions.append(session)

@@ -7,12 +7,19 @@ import contextlib
 import logging
 import socket
 import threading
+import time
 
 _log = logging.getLogger(__name__)
 
 
 class ThreadedTCPServer(abc.ABC):
-    """Bind ``host:port`` (0 picks a free port), accept, serve each client in a thread."""
+    """Bind ``host:port`` (0 picks a free port), accept, serve each client in a thread.
+
+    At most ``max_clients`` connections are served. A new client is never turned away:
+    when all slots are taken, the connection that has been quiet longest (nothing
+    received from it, and :meth:`busy` not true of it) is closed to make room, so that
+    idle connections cannot lock out a client or the out-of-band stop.
+    """
 
     name = "tcp"
 
@@ -23,8 +30,10 @@ class ThreadedTCPServer(abc.ABC):
         self._listener: socket.socket | None = None
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
-        self._clients: set[socket.socket] = set()
+        self._clients: dict[socket.socket, float] = {}  # socket -> when it last sent [monotonic s]
         self._clients_lock = threading.Lock()
+        #: connections closed to make room for a new client
+        self.evicted = 0
 
     @property
     def port(self) -> int:
@@ -75,10 +84,8 @@ class ThreadedTCPServer(abc.ABC):
                 return
             with self._clients_lock:
                 if len(self._clients) >= self.max_clients:
-                    _log.warning("%s: refusing %s: %d clients already", self.name, addr, self.max_clients)
-                    sock.close()
-                    continue
-                self._clients.add(sock)
+                    self._evict_quietest(addr)
+                self._clients[sock] = time.monotonic()
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             sock.settimeout(0.1)
             thread = threading.Thread(
@@ -91,6 +98,25 @@ class ThreadedTCPServer(abc.ABC):
             self._threads = [t for t in self._threads if t.is_alive()]
             self._threads.append(thread)
 
+    def _evict_quietest(self, addr: tuple[str, int]) -> None:
+        # called with the clients lock held
+        candidates = [(t, sock) for sock, t in self._clients.items() if not self.busy(sock)]
+        if not candidates:
+            candidates = [(t, sock) for sock, t in self._clients.items()]
+        quiet_since, victim = min(candidates, key=lambda c: c[0])
+        _log.warning(
+            "%s: %d clients: closing the one quiet for %.1f s to make room for %s:%d",
+            self.name, len(self._clients), time.monotonic() - quiet_since, addr[0], addr[1],
+        )
+        del self._clients[victim]
+        self.evicted += 1
+        with contextlib.suppress(OSError):
+            victim.shutdown(socket.SHUT_RDWR)
+
+    def busy(self, sock: socket.socket) -> bool:
+        """Whether a client counts as active although it sends nothing (a stream it reads)."""
+        return False
+
     def _serve_and_close(self, sock: socket.socket, addr: tuple[str, int]) -> None:
         try:
             self.serve(sock, addr)
@@ -100,16 +126,21 @@ class ThreadedTCPServer(abc.ABC):
             _log.exception("%s: client %s:%d handler failed", self.name, addr[0], addr[1])
         finally:
             with self._clients_lock:
-                self._clients.discard(sock)
+                self._clients.pop(sock, None)
             with contextlib.suppress(OSError):
                 sock.close()
 
     def recv(self, sock: socket.socket) -> bytes | None:
         """Receive what is there; b'' when the peer closed, None on a timeout."""
         try:
-            return sock.recv(65536)
+            data = sock.recv(65536)
         except TimeoutError:
             return None
+        if data:
+            with self._clients_lock:
+                if sock in self._clients:
+                    self._clients[sock] = time.monotonic()
+        return data
 
     @abc.abstractmethod
     def serve(self, sock: socket.socket, addr: tuple[str, int]) -> None:
