@@ -247,14 +247,17 @@ def test_a_client_that_stops_reading_is_dropped_without_a_stale_backlog(robot):
     sock.sendall(protocol.encode_setup_outputs(names, 500))
     sock.sendall(protocol.encode_start())
     time.sleep(3.0)  # 3 s at 500 Hz of ~450-byte packages would be 0.7 MB
-    received = 0
+    received, closed = 0, False
     sock.settimeout(2.0)
-    while True:
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:
         data = sock.recv(65536)
         if not data:
+            closed = True
             break
         received += len(data)
     sock.close()
+    assert closed
     assert received < 400_000
     # and the server goes on serving others
     peer = RawRTDE(robot.rtde_port)
