@@ -8,6 +8,7 @@ bounded lines.
 
 from __future__ import annotations
 
+import itertools
 import os
 import socket
 import subprocess
@@ -16,24 +17,24 @@ import time
 from pathlib import Path
 
 import pytest
+from test_mock_robot import HOST, RawRTDE, _dashboard, _mock, _wait
 
 from drivers.rtde import protocol
 from drivers.rtde.protocol import INVALID_RECIPE_ID, NOT_FOUND, PacketType
-from test_mock_robot import HOST, RawRTDE, _dashboard, _mock, _wait
 
 _GUIDE = Path(__file__).parent / "data" / "rtde_guide_variables.tsv"
 
 #: the output recipe of UR's RTDE client example, examples/record_configuration.xml
 #: (UniversalRobots/RTDE_Python_Client_Library): the fields it does not comment out
-RECORD_EXAMPLE_OUTPUTS = (
-    "timestamp target_q target_qd target_qdd target_current target_moment actual_q actual_qd"
-    " actual_current joint_control_output actual_TCP_pose actual_TCP_speed actual_TCP_force"
-    " target_TCP_pose target_TCP_speed actual_digital_input_bits joint_temperatures"
-    " actual_execution_time robot_mode joint_mode safety_status actual_tool_accelerometer"
-    " speed_scaling target_speed_fraction actual_momentum actual_main_voltage"
-    " actual_robot_voltage actual_robot_current actual_joint_voltage actual_digital_output_bits"
-    " runtime_state joint_position_deviation_ratio"
-).split()
+RECORD_EXAMPLE_OUTPUTS = """
+timestamp target_q target_qd target_qdd target_current target_moment actual_q actual_qd
+actual_current joint_control_output actual_TCP_pose actual_TCP_speed actual_TCP_force
+target_TCP_pose target_TCP_speed actual_digital_input_bits joint_temperatures
+actual_execution_time robot_mode joint_mode safety_status actual_tool_accelerometer
+speed_scaling target_speed_fraction actual_momentum actual_main_voltage actual_robot_voltage
+actual_robot_current actual_joint_voltage actual_digital_output_bits runtime_state
+joint_position_deviation_ratio
+""".split()  # noqa: SIM905
 
 
 def _guide() -> list[tuple[str, str, str]]:
@@ -123,7 +124,7 @@ def test_the_record_example_recipe_of_urs_client_streams_at_125_hz(robot):
             values = recipe.decode(packet)
             stamps.append(values["timestamp"])
             assert 0.0 <= values["joint_position_deviation_ratio"] <= 1.0
-        steps = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
+        steps = [b - a for a, b in itertools.pairwise(stamps)]
         assert all(s == pytest.approx(0.008, abs=1e-9) for s in steps)
     finally:
         peer.close()
@@ -152,7 +153,7 @@ def test_urs_record_example_records_from_the_mock(robot, tmp_path):
     assert 240 <= len(lines) - 1 <= 250  # record.py stops near --samples
     column = header.index("timestamp")
     stamps = [float(line.split()[column]) for line in lines[1:]]
-    assert all(b - a == pytest.approx(0.008, abs=1e-9) for a, b in zip(stamps, stamps[1:], strict=False))
+    assert all(b - a == pytest.approx(0.008, abs=1e-9) for a, b in itertools.pairwise(stamps))
 
 
 def test_output_and_input_recipes_are_numbered_apart(robot):
@@ -178,8 +179,8 @@ def test_input_packages_before_start_are_applied(robot):
     peer = RawRTDE(robot.rtde_port)
     try:
         reply = peer.setup_inputs(["standard_digital_output_mask", "standard_digital_output"])
-        recipe = protocol.Recipe(reply.recipe_id, ("standard_digital_output_mask", "standard_digital_output"),
-                                 reply.types)
+        names = ("standard_digital_output_mask", "standard_digital_output")
+        recipe = protocol.Recipe(reply.recipe_id, names, reply.types)
         peer.send(recipe.encode({"standard_digital_output_mask": 0b100, "standard_digital_output": 0b100}))
         assert _wait(lambda: robot.controller.digital_outputs[2])
         assert not any(robot.controller.digital_outputs[i] for i in (0, 1, 3))
@@ -190,7 +191,8 @@ def test_input_packages_before_start_are_applied(robot):
 def test_protocol_version_1_is_accepted(robot):
     peer = RawRTDE(robot.rtde_port)
     try:
-        packet = peer.request(protocol.encode_request_protocol_version(1), PacketType.REQUEST_PROTOCOL_VERSION)
+        request = protocol.encode_request_protocol_version(1)
+        packet = peer.request(request, PacketType.REQUEST_PROTOCOL_VERSION)
         assert protocol.decode_accepted(packet)
     finally:
         peer.close()

@@ -20,10 +20,9 @@ import time
 from collections.abc import Iterator
 from typing import IO
 
+import netns
 import numpy as np
 import pytest
-
-import netns
 
 _NO_NETNS = netns.available()
 pytestmark = pytest.mark.skipif(bool(_NO_NETNS), reason=f"no private network namespace: {_NO_NETNS}")
@@ -61,7 +60,7 @@ def _start_mock(net: netns.PrivateNetwork, log: IO[bytes], *extra: str) -> subpr
                 if proc.poll() is not None or time.monotonic() > deadline:
                     proc.kill()
                     log.seek(0)
-                    raise RuntimeError(f"the mock did not start: {log.read().decode()[-2000:]}")
+                    raise RuntimeError(f"the mock did not start: {log.read().decode()[-2000:]}") from None
                 time.sleep(0.05)
     return proc
 

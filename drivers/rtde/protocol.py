@@ -146,7 +146,13 @@ OUTPUT_TYPES: Mapping[str, str] = _table(
         ),
         (
             "VECTOR3D",
-            ["actual_tool_accelerometer", "payload_cog", "elbow_position", "elbow_velocity", "target_gravity"],
+            [
+                "actual_tool_accelerometer",
+                "payload_cog",
+                "elbow_position",
+                "elbow_velocity",
+                "target_gravity",
+            ],
         ),
         (
             "INT32",

@@ -28,7 +28,7 @@ from sim.mock_robot.urscript import URScriptError, URScriptSyntaxError
 if TYPE_CHECKING:
     from sim.mock_robot.backend import BackendState, RobotBackend
     from sim.mock_robot.interpreter import Interpreter
-    from sim.mock_robot.program import Registers
+    from sim.mock_robot.registers import Registers
 
 #: URScript built-ins the mock does not implement: calling one stops the program
 KNOWN_UNIMPLEMENTED = frozenset(

@@ -20,6 +20,7 @@ stream; run in real time (the default) for a client that commands the arm.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import signal
 import threading
@@ -73,6 +74,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--start-running",
         action="store_true",
         help="start powered on with brakes released (default: powered off, as URSim)",
+    )
+    parser.add_argument(
+        "--stats-file",
+        default=None,
+        help="at exit, write the loop's timing (how late ticks started) and the URScript"
+        " interpreter's cost per step as JSON to this file",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG level")
 
@@ -185,7 +192,39 @@ def run(args: argparse.Namespace) -> int:
         robot.stop()
         for sig, handler in previous.items():  # an embedding process keeps its own
             signal.signal(sig, handler)
+        if getattr(args, "stats_file", None):
+            write_stats(robot, args.stats_file)
     return 0
+
+
+def write_stats(robot: MockRobot, path: str) -> None:
+    """Write the loop's timing and the interpreter's step costs as JSON to ``path``.
+
+    ``tick_lateness_ms``: how late each real-time tick started after its due time;
+    ``urscript_step_us``: the cost of each controller step of a running program (its
+    threads and the motion they command, not the physics), as CPU time of the loop's
+    thread [µs], and ``urscript_step_wall_us`` its wall time (preemption included);
+    percentiles of each.
+    """
+    import numpy as np
+
+    def percentiles(values: list[float], scale: float) -> dict[str, float | int | None]:
+        if not values:
+            return {"n": 0, "p50": None, "p99": None, "max": None}
+        a = np.asarray(values) * scale
+        return {"n": len(values), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+                "max": float(a.max())}
+
+    stats = {
+        "ticks": robot.controller.ticks,
+        "late_ticks": robot.late_ticks,
+        "period_s": robot.controller.period_s,
+        "tick_lateness_ms": percentiles(list(robot.tick_lateness_s), 1e3),
+        "urscript_step_us": percentiles(list(robot.controller.step_costs_s), 1e6),
+        "urscript_step_wall_us": percentiles(list(robot.controller.step_walls_s), 1e6),
+    }
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump(stats, f)
 
 
 def _run_lockstep(robot: MockRobot, stop: threading.Event) -> None:

@@ -114,8 +114,10 @@ class MockController:
         self.external_force_torque: tuple[float, ...] = (0.0,) * 6
         #: the cost of the last tick's program and motion step [s]
         self.last_tick_s = 0.0
-        #: interpreter cost of the recent steps [s] (threads and motion, not the physics)
+        #: interpreter cost of the recent steps: CPU time [s] (threads and motion, not the physics)
         self.step_costs_s: deque[float] = deque(maxlen=100_000)
+        #: the wall time of the same steps [s] (preemption included)
+        self.step_walls_s: deque[float] = deque(maxlen=100_000)
         self._kinematics: Kinematics | None = None
         self._motions = MotionController(backend, self.period_s)
         self._to_close: list[RunningProgram] = []
@@ -402,6 +404,7 @@ class MockController:
                 elif not self._watchdog_fired():
                     program.step()
                     self.step_costs_s.append(program.last_step_s)
+                    self.step_walls_s.append(program.last_step_wall_s)
             elif program is None:
                 self._motions.step()  # no program: the arm comes to rest
             self.last_tick_s = time.perf_counter() - started

@@ -26,15 +26,25 @@ import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import greenlet
 
 from sim.mock_robot import urscript as ast
 from sim.mock_robot.urscript import URScriptError, URScriptSyntaxError
 
-if TYPE_CHECKING:
-    from sim.mock_robot.builtins import Builtins
+
+class Builtins(Protocol):
+    """The built-in functions a program is compiled against (:mod:`sim.mock_robot.builtins`)."""
+
+    def knows(self, name: str) -> bool:
+        """Whether ``name`` is a URScript built-in (implemented or not)."""
+
+    def lookup(self, name: str, line: int) -> Callable[..., Any]:
+        """The callable for ``name``; raise URScriptSyntaxError if URScript has no such function."""
+
+    def bind(self, interp: Interpreter) -> None:
+        """Attach the interpreter whose threads the blocking functions suspend."""
 
 _log = logging.getLogger(__name__)
 

@@ -11,35 +11,14 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 from sim.mock_robot.builtins import Builtins, ControllerIO
 from sim.mock_robot.interpreter import Interpreter, compile_program
 from sim.mock_robot.motion import Kinematics, MotionController
+from sim.mock_robot.registers import Registers
 from sim.mock_robot.urscript import URScriptError
 
-
-@dataclass
-class Registers:
-    """The controller's RTDE registers and when each input was last written.
-
-    ``input_updated_s`` maps an input name to the controller time of its last update
-    [s]; the watchdog reads it. Bit registers: 0-63 are the fieldbus/controller range
-    (``input_bit_registers0_to_31`` / ``32_to_63``), 64-127 the external clients'.
-    """
-
-    int_in: list[int]
-    double_in: list[float]
-    int_out: list[int]
-    double_out: list[float]
-    input_updated_s: dict[str, float]
-    bit_in: list[bool]
-    bit_out: list[bool]
-
-    @classmethod
-    def zeros(cls) -> Registers:
-        """All registers zero, nothing written yet."""
-        return cls([0] * 48, [0.0] * 48, [0] * 48, [0.0] * 48, {}, [False] * 128, [False] * 128)
+__all__ = ["Registers", "RunningProgram"]
 
 
 class RunningProgram:
@@ -55,16 +34,20 @@ class RunningProgram:
         self.motions = motions
         self.interpreter: Interpreter = compile_program(text, self.builtins, on_finish)
         self.name = self.interpreter.name
-        #: the cost of the last step [s] (threads and motion, not the physics)
+        #: the cost of the last step (threads and motion, not the physics): the CPU time of
+        #: the stepping thread [s], which preemption by other processes does not inflate,
+        #: and the wall time it took [s]
         self.last_step_s = 0.0
+        self.last_step_wall_s = 0.0
 
     def step(self) -> None:
         """One controller step: the threads, then the motion they command."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         self.interpreter.step()
         if not self.interpreter.finished:
             self.motions.step()
-        self.last_step_s = time.perf_counter() - t0
+        self.last_step_s = time.thread_time() - c0
+        self.last_step_wall_s = time.perf_counter() - t0
 
     @property
     def finished(self) -> bool:

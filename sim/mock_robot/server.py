@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
@@ -87,6 +88,8 @@ class MockRobot:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.late_ticks = 0
+        #: how late each real-time tick started after its due time, the recent ones [s]
+        self.tick_lateness_s: deque[float] = deque(maxlen=200_000)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -168,6 +171,7 @@ class MockRobot:
         period = self.controller.period_s
         next_s = time.perf_counter()
         while not self._stop.is_set():
+            self.tick_lateness_s.append(max(0.0, time.perf_counter() - next_s))
             try:
                 self._tick()
             except Exception:

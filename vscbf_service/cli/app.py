@@ -71,6 +71,13 @@ def _cmd_bench_control(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_rtde(args: argparse.Namespace) -> int:
+    from vscbf_service.bench.rtde import bench_rtde
+
+    print(_dump(bench_rtde(seconds=args.seconds, servo_seconds=args.servo_seconds, backend=args.backend)))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -116,6 +123,16 @@ def build_parser() -> argparse.ArgumentParser:
     svc.add_argument("--rates", type=float, nargs="+", default=None,
                      help="camera rates to try for max_rate_hz [Hz] (default 30 60 90 120 150 200 250)")
     svc.set_defaults(func=_cmd_bench_service)
+    rt = bench_sub.add_parser(
+        "rtde",
+        help="the RTDE client beside ur_rtde against the mock robot; the mock's jitter and URScript cost",
+    )
+    rt.add_argument("--seconds", type=float, default=60.0, help="500 Hz streaming to both clients [s]")
+    rt.add_argument("--servo-seconds", type=float, default=10.0,
+                    help="ur_rtde servoJ stream through the mock's URScript interpreter [s]")
+    rt.add_argument("--backend", choices=("mujoco", "kinematic"), default="mujoco",
+                    help="the mock robot's backend (default mujoco)")
+    rt.set_defaults(func=_cmd_bench_rtde)
     # the modules that add subcommands of their own, each with register(subparsers)
     from sim.mock_robot import cli as mock_robot_cli
     from vscbf_service.cli import experiment, recordings, report
