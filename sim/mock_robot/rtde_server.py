@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
-import select
 import socket
 import threading
 import time
@@ -114,14 +113,18 @@ class RTDEServer(ThreadedTCPServer):
                 for n, t in zip(recipe.names, recipe.types, strict=True)
             }
         )
+        # never blocks the motion loop: what the send buffer cannot take at once means the
+        # client stopped reading (a part sent would leave its stream cut mid-package)
         try:
-            _, writable, _ = select.select([], [session.sock], [], 0)
-            if not writable:
-                self._drop(session, "not reading its data (send buffer full)")
-                return
-            session.send(packet)
+            with session.send_lock:
+                sent = session.sock.send(packet, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            sent = 0
         except (OSError, ValueError) as error:  # ValueError: closed by its handler meanwhile
             self._drop(session, f"send failed: {error}")
+            return
+        if sent < len(packet):
+            self._drop(session, f"not reading its data (send buffer full: {sent} of {len(packet)} bytes went)")
 
     def busy(self, sock: socket.socket) -> bool:
         """A client that streams is active although it only reads."""
