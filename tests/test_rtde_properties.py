@@ -9,6 +9,7 @@ a hang.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import socket
 import struct
@@ -116,20 +117,16 @@ def test_packet_reader_and_every_decoder_on_arbitrary_bytes(data, cuts):
     recipe = Recipe(1, ("a", "b"), ("VECTOR6D", "INT32"))
     for packet in packets:
         for decode in (*_DECODERS, recipe.decode):
-            try:
+            with contextlib.suppress(ProtocolError):
                 decode(packet)
-            except ProtocolError:
-                pass
 
 
 @given(st.integers(0, 255), st.binary(max_size=400))
 def test_every_decoder_on_an_arbitrary_payload_of_every_type(packet_type, payload):
     packet = Packet(packet_type, payload)
     for decode in _DECODERS:
-        try:
+        with contextlib.suppress(ProtocolError):
             decode(packet)
-        except ProtocolError:
-            pass
 
 
 # --------------------------------------------------------------------------- the mock's parsers
@@ -164,17 +161,17 @@ def test_the_mock_rtde_server_on_arbitrary_bytes(server, data):
 def test_the_mock_dashboard_answers_any_line(text):
     controller = MockController(KinematicBackend(), start_running=True)
     reply = DashboardServer(controller).answer(text)
-    assert isinstance(reply, str) and "\n" not in reply
+    assert isinstance(reply, str) and "\n" not in reply and "\r" not in reply
+
+
+_URSCRIPT_ALPHABET = list("defn ():=+-*/%[]p,.0123456789abcxyz_\n\"'#<>!endwhileifthread")
 
 
 @settings(max_examples=300)
-@given(st.text(alphabet=st.sampled_from(list("defn ():=+-*/%[]p,.0123456789abcxyz_\n\"'#<>!endwhileifthread")),
-               max_size=200))
+@given(st.text(alphabet=st.sampled_from(_URSCRIPT_ALPHABET), max_size=200))
 def test_the_urscript_parser_on_arbitrary_text(text):
-    try:
+    with contextlib.suppress(URScriptSyntaxError):
         parse(text)
-    except URScriptSyntaxError:
-        pass
 
 
 # --------------------------------------------------------------------------- the client's parser
@@ -199,11 +196,8 @@ class _Garbage:
                 sock, _ = self.listener.accept()
             except TimeoutError:
                 continue
-            with_data = self.data
-            try:
-                sock.sendall(with_data)
-            except OSError:
-                pass
+            with contextlib.suppress(OSError):
+                sock.sendall(self.data)
             held.append(sock)
             held = held[-4:]
         for s in held:

@@ -88,7 +88,11 @@ class DashboardServer(ThreadedTCPServer):
         sock.sendall(reply.encode())
 
     def answer(self, command: str) -> str:
-        """Return the reply to one command line."""
+        """Return the reply to one command line: one line, whatever the command held."""
+        reply = self._answer(command)
+        return reply.replace("\r", " ").replace("\n", " ")
+
+    def _answer(self, command: str) -> str:
         c = self.controller
         key = command.strip()
         lower = key.lower()

@@ -124,7 +124,7 @@ class RTDEServer(ThreadedTCPServer):
             self._drop(session, f"send failed: {error}")
             return
         if sent < len(packet):
-            self._drop(session, f"not reading its data (send buffer full: {sent} of {len(packet)} bytes went)")
+            self._drop(session, f"not reading its data (send buffer full: {sent} of {len(packet)} bytes)")
 
     def busy(self, sock: socket.socket) -> bool:
         """A client that streams is active although it only reads."""

@@ -670,7 +670,7 @@ class _Parser:
                 args: list[Node] = []
                 kwargs: list[tuple[str, Node]] = []
                 while not self.at_op(")"):
-                    after = self.tokens[self.i + 1]
+                    after = self.tokens[min(self.i + 1, len(self.tokens) - 1)]  # EOF is last
                     if self.at("NAME") and after.kind == "OP" and after.text == "=":
                         key = self.advance().text
                         self.advance()
