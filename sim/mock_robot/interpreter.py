@@ -235,13 +235,33 @@ class _Compiler:
         return neg
 
     def _e_Binary(self, node: ast.Binary, scope: _Scope) -> Expr:
+        op, line = node.op, node.line
+        if op in ("and", "or"):
+            # a chain (``cmd == 24 or cmd == 11 or ...``) is one loop, not nested closures
+            operands = [self.expr(n, scope) for n in _chain(node, op)]
+            if op == "or":
+                def any_of(f: Frame) -> bool:
+                    for operand in operands:
+                        if operand(f):
+                            return True
+                    return False
+                return any_of
+
+            def all_of(f: Frame) -> bool:
+                for operand in operands:
+                    if not operand(f):
+                        return False
+                return True
+            return all_of
+        if op in ("==", "!=") and isinstance(node.right, ast.Const):
+            # the common ``x == 11``: compare with the constant directly
+            const = node.right.value
+            left_only = self.expr(node.left, scope)
+            if op == "==":
+                return lambda f: left_only(f) == const
+            return lambda f: left_only(f) != const
         left = self.expr(node.left, scope)
         right = self.expr(node.right, scope)
-        op, line = node.op, node.line
-        if op == "and":
-            return lambda f: bool(left(f)) and bool(right(f))
-        if op == "or":
-            return lambda f: bool(left(f)) or bool(right(f))
         if op == "xor":
             return lambda f: bool(left(f)) != bool(right(f))
         if op == "==":
@@ -302,6 +322,16 @@ class _Compiler:
         if missing:
             raise URScriptSyntaxError(f"{name}() is missing arguments: {', '.join(missing)}", line)
         positional = list(zip(params, args, strict=False))
+        if not kwargs and len(args) == len(params):
+            # the usual call: every parameter by position
+            def call_positional(f: Frame) -> Any:
+                frame: Frame = {p: _copy(a(f)) for p, a in positional}
+                try:
+                    functions[name](frame)
+                except RecursionError:
+                    raise URScriptError(f"recursion too deep in {name}()", line) from None
+                return frame.get(_RET)
+            return call_positional
 
         def call(f: Frame) -> Any:
             frame: Frame = {}
@@ -511,6 +541,16 @@ class _Compiler:
         def run() -> None:
             body({})
         return run
+
+
+def _chain(node: ast.Node, op: str) -> list[ast.Node]:
+    """The operands of a left-nested chain of one boolean operator, in order."""
+    operands: list[ast.Node] = []
+    while isinstance(node, ast.Binary) and node.op == op:
+        operands.extend(reversed(_chain(node.right, op)))
+        node = node.left
+    operands.append(node)
+    return operands[::-1]
 
 
 def type_name(value: Any) -> str:

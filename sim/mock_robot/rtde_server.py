@@ -43,7 +43,7 @@ _SOURCE = "RTDE"
 #: the kernel send buffer of a client's connection [bytes] (the kernel doubles it): a
 #: client that stops reading is dropped once this much is queued, instead of being
 #: handed a backlog of stale packages (loopback autotuning grows it to megabytes)
-SEND_BUFFER_BYTES = 64 * 1024
+SEND_BUFFER_BYTES = 128 * 1024
 
 
 @dataclass
