@@ -114,6 +114,8 @@ class MockController:
         self.external_force_torque: tuple[float, ...] = (0.0,) * 6
         #: the cost of the last tick's program and motion step [s]
         self.last_tick_s = 0.0
+        #: the output names some client streams (the RTDE server keeps it); None: all
+        self.wanted_outputs: frozenset[str] | None = None
         #: interpreter cost of the recent steps: CPU time [s] (threads and motion, not the physics)
         self.step_costs_s: deque[float] = deque(maxlen=100_000)
         #: the wall time of the same steps [s] (preemption included)
@@ -450,9 +452,6 @@ class MockController:
         for i, on in enumerate(self.digital_outputs[:16]):
             tool_bits |= int(on) << i
         joint_mode = _JOINT_RUNNING if running else _JOINT_IDLE if powered else _JOINT_POWER_OFF
-        kin = self._output_kinematics()
-        actual_twist = kin.jacobian_base(state.q_rad) @ np.asarray(state.qd_rad_s)
-        target_twist = kin.jacobian_base(state.target_q_rad) @ np.asarray(state.target_qd_rad_s)
         values: dict[str, Value] = {
             "timestamp": self.time_s,
             "control_step": self.ticks,
@@ -461,9 +460,6 @@ class MockController:
             "target_q": state.target_q_rad,
             "target_qd": state.target_qd_rad_s,
             "actual_TCP_pose": state.tcp_pose,
-            "target_TCP_pose": tuple(kin.pose(state.target_q_rad)),
-            "actual_TCP_speed": tuple(actual_twist.tolist()),
-            "target_TCP_speed": tuple(target_twist.tolist()),
             "robot_mode": int(self.robot_mode),
             "safety_mode": int(self.safety_mode),
             "safety_status": int(self.safety_mode),
@@ -490,6 +486,17 @@ class MockController:
             "speed_slider_fraction": self.speed_slider_fraction,
             "external_force_torque": self.external_force_torque,
         }
+        # the kinematics cost a third of a tick: computed only when a client streams them
+        wanted = self.wanted_outputs
+        kin = self._output_kinematics()
+        if wanted is None or "target_TCP_pose" in wanted:
+            values["target_TCP_pose"] = tuple(kin.pose(state.target_q_rad))
+        if wanted is None or "actual_TCP_speed" in wanted:
+            twist = kin.jacobian_base(state.q_rad) @ np.asarray(state.qd_rad_s)
+            values["actual_TCP_speed"] = tuple(twist.tolist())
+        if wanted is None or "target_TCP_speed" in wanted:
+            twist = kin.jacobian_base(state.target_q_rad) @ np.asarray(state.target_qd_rad_s)
+            values["target_TCP_speed"] = tuple(twist.tolist())
         values.update(zip(_INT_OUT, regs.int_out, strict=True))
         values.update(zip(_DOUBLE_OUT, regs.double_out, strict=True))
         values.update(zip(_INT_IN, regs.int_in, strict=True))

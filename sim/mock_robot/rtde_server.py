@@ -84,6 +84,7 @@ class RTDEServer(ThreadedTCPServer):
         self._owners: dict[str, _Session] = {}  # input name -> the session that holds it
         self._lock = threading.Lock()
         self.protocol_errors: list[str] = []
+        controller.wanted_outputs = frozenset()
 
     # ------------------------------------------------------------------ streaming
 
@@ -197,6 +198,15 @@ class RTDEServer(ThreadedTCPServer):
                 self._sessions.remove(session)
             for name in [n for n, owner in self._owners.items() if owner is session]:
                 del self._owners[name]
+        self._update_wanted()
+
+    def _update_wanted(self) -> None:
+        """Tell the controller which outputs some client's recipe holds."""
+        with self._lock:
+            sessions = list(self._sessions)
+        self.controller.wanted_outputs = frozenset(
+            name for s in sessions for out in list(s.outputs.values()) for name in out.recipe.names
+        )
 
     def _handle(self, session: _Session, packet: Packet) -> None:
         kind = packet.type
@@ -264,6 +274,7 @@ class RTDEServer(ThreadedTCPServer):
         session.outputs[recipe_id] = _OutputRecipe(
             Recipe(recipe_id, request.names, types), 1.0 / request.frequency_hz
         )
+        self._update_wanted()
         return SetupReply(recipe_id, types)
 
     def _setup_inputs(self, session: _Session, packet: Packet) -> SetupReply:
