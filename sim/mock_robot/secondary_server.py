@@ -1,10 +1,10 @@
 """The mock controller's secondary (30002) and real-time (30003) script interfaces.
 
 A client sends URScript text. A top-level ``def name(): ... end`` block is one
-program; it goes to :meth:`MockController.load_program`, which runs it only if it is
-the project's control program and logs anything else as unsupported. Lines outside a
-program (single commands) are logged as unsupported too: the mock never pretends to
-have run them.
+program, and a line outside a program (a single command, as python-urx sends) is a
+program of its own; each goes to :meth:`MockController.load_program`, which compiles
+it with the mock's URScript interpreter and runs it (or reports its syntax or compile
+error, as the controller does, and runs nothing).
 
 **No state stream.** A real controller streams robot-state messages to every client
 of these ports (the secondary interface a version message and then robot-state
@@ -16,7 +16,8 @@ here is nothing).
 
 Because the server only reads, a client that only reads, or never sends, blocks
 neither the server nor other clients; it holds one of the server's client slots
-until it disconnects or the mock stops. A client that sends an endless line or
+until it disconnects, the mock stops, or a new client needs the slot (the quietest
+connection is closed then). A client that sends an endless line or
 program is cut off (:data:`MAX_LINE_CHARS`, :data:`MAX_PROGRAM_LINES`) and logged,
 so that it cannot exhaust memory.
 """
