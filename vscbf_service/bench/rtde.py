@@ -12,7 +12,9 @@ Two phases, each client in a process of its own (its CPU time is its own):
    :class:`~drivers.rtde.client.RTDEClient` (no program uploaded: streaming only) and
    ur_rtde's ``RTDEReceiveInterface`` (its default variables).
    ``received``: data packages our client decoded; ``missed``: the controller steps
-   between its first and last package that it did not get (goal 0);
+   between its first and last package that it did not get (goal 0); ``controller_s``:
+   the controller time those packages span (below ``seconds`` when the mock's loop fell
+   behind real time); ``client_error``: why our client's stream ended early, if it did;
    ``client_cpu_s_per_s`` / ``ur_rtde_cpu_s_per_s``: CPU seconds per wall second of
    each client process; ``cpu_ratio_vs_ur_rtde``: ours over ur_rtde's (goal ≤ 2).
 2. ``servo_seconds`` (10) of ur_rtde's ``RTDEControlInterface.servoJ`` at 500 Hz (a sine
@@ -152,6 +154,10 @@ def bench_rtde(seconds: float = 60.0, servo_seconds: float = 10.0, backend: str 
     result.update(
         received=ours_r["received"],
         missed=ours_r["missed"],
+        # the controller time the stream covered (less than ``seconds`` when the mock's loop
+        # fell behind real time), and why our client's stream ended early, if it did
+        controller_s=ours_r["controller_s"],
+        client_error=ours_r["error"],
         client_cpu_s_per_s=ours_r["cpu_s_per_s"],
         ur_rtde_cpu_s_per_s=theirs_r["cpu_s_per_s"] if theirs_r else None,
         cpu_ratio_vs_ur_rtde=(ours_r["cpu_s_per_s"] / theirs_r["cpu_s_per_s"]
@@ -197,8 +203,10 @@ def _run_ours(host: str, port: int, seconds: float) -> dict[str, Any]:
         period = 1.0 / (client.frequency_hz or RATE_HZ)
         steps = round((ts1 - ts0) / period)
         received = n1 - n0
+        error = client.connection_error()
         return {"received": received, "missed": max(0, steps - received),
-                "cpu_s_per_s": (cpu1 - cpu0) / (wall1 - wall0)}
+                "cpu_s_per_s": (cpu1 - cpu0) / (wall1 - wall0),
+                "controller_s": ts1 - ts0, "error": str(error) if error is not None else None}
     finally:
         client.close()
 
