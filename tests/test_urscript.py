@@ -181,7 +181,11 @@ def test_an_unknown_name_is_a_compile_error(ctl):
 
 
 def test_an_unimplemented_builtin_stops_the_program_when_reached(ctl):
-    text = "def prog():\n  textmsg(\"before\")\n  sync()\n  force_mode(p[0,0,0,0,0,0], [0,0,1,0,0,0], [0,0,1,0,0,0], 2, [1,1,1,1,1,1])\n  textmsg(\"after\")\nend\n"
+    text = (
+        "def prog():\n  textmsg(\"before\")\n  sync()\n"
+        "  force_mode(p[0,0,0,0,0,0], [0,0,1,0,0,0], [0,0,1,0,0,0], 2, [1,1,1,1,1,1])\n"
+        "  textmsg(\"after\")\nend\n"
+    )
     out = _run(ctl, text, steps=10)
     assert out == ["before"]
     (error,) = _errors(ctl)

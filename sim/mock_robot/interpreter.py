@@ -241,14 +241,15 @@ class _Compiler:
             operands = [self.expr(n, scope) for n in _chain(node, op)]
             if op == "or":
                 def any_of(f: Frame) -> bool:
-                    for operand in operands:
+                    # a loop: cheaper than any() of a generator
+                    for operand in operands:  # noqa: SIM110
                         if operand(f):
                             return True
                     return False
                 return any_of
 
             def all_of(f: Frame) -> bool:
-                for operand in operands:
+                for operand in operands:  # noqa: SIM110
                     if not operand(f):
                         return False
                 return True

@@ -203,7 +203,7 @@ def _run_ours(host: str, port: int, seconds: float) -> dict[str, Any]:
         period = 1.0 / (client.frequency_hz or RATE_HZ)
         steps = round((ts1 - ts0) / period)
         received = n1 - n0
-        error = client.connection_error()
+        error = client.connection_error
         return {"received": received, "missed": max(0, steps - received),
                 "cpu_s_per_s": (cpu1 - cpu0) / (wall1 - wall0),
                 "controller_s": ts1 - ts0, "error": str(error) if error is not None else None}
