@@ -121,6 +121,7 @@ class MockController:
         #: the wall time of the same steps [s] (preemption included)
         self.step_walls_s: deque[float] = deque(maxlen=100_000)
         self._kinematics: Kinematics | None = None
+        self._out_kinematics: Kinematics | None = None
         self._motions = MotionController(backend, self.period_s)
         self._to_close: list[RunningProgram] = []
 
@@ -488,15 +489,14 @@ class MockController:
         }
         # the kinematics cost a third of a tick: computed only when a client streams them
         wanted = self.wanted_outputs
-        kin = self._output_kinematics()
         if wanted is None or "target_TCP_pose" in wanted:
-            values["target_TCP_pose"] = tuple(kin.pose(state.target_q_rad))
+            values["target_TCP_pose"] = tuple(self._output_kinematics().pose(state.target_q_rad))
         if wanted is None or "actual_TCP_speed" in wanted:
-            twist = kin.jacobian_base(state.q_rad) @ np.asarray(state.qd_rad_s)
+            twist = self._output_kinematics().jacobian_base(state.q_rad) @ np.asarray(state.qd_rad_s)
             values["actual_TCP_speed"] = tuple(twist.tolist())
         if wanted is None or "target_TCP_speed" in wanted:
-            twist = kin.jacobian_base(state.target_q_rad) @ np.asarray(state.target_qd_rad_s)
-            values["target_TCP_speed"] = tuple(twist.tolist())
+            J = self._output_kinematics().jacobian_base(state.target_q_rad)
+            values["target_TCP_speed"] = tuple((J @ np.asarray(state.target_qd_rad_s)).tolist())
         values.update(zip(_INT_OUT, regs.int_out, strict=True))
         values.update(zip(_DOUBLE_OUT, regs.double_out, strict=True))
         values.update(zip(_INT_IN, regs.int_in, strict=True))
@@ -506,9 +506,10 @@ class MockController:
         return values
 
     def _output_kinematics(self) -> Kinematics:
-        if self._kinematics is None:
-            self._kinematics = Kinematics()
-        return self._kinematics
+        # an instance of its own, made when first needed: the program's is not shared
+        if self._out_kinematics is None:
+            self._out_kinematics = Kinematics()
+        return self._out_kinematics
 
     # ------------------------------------------------------------------ helpers
 
