@@ -5,7 +5,9 @@ types for every variable (``NOT_FOUND`` for unknown names), ``IN_USE`` for an in
 that another client holds, data packages at each output recipe's frequency from the
 moment the start reply went out, and several clients at once. A malformed packet
 gets an exception text message and closes that client only. A client that stops
-reading is dropped, as the real controller does.
+reading is dropped once its send buffer (:data:`SEND_BUFFER_BYTES`) is full, as the
+real controller does, and never receives a stale backlog. Idle connections cannot lock
+out a new client (:class:`~sim.mock_robot.tcp.ThreadedTCPServer`).
 """
 
 from __future__ import annotations
@@ -13,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
-import select
 import socket
 import threading
 import time
@@ -39,6 +40,10 @@ from vscbf_service.errors import ProtocolError
 
 _log = logging.getLogger(__name__)
 _SOURCE = "RTDE"
+#: the kernel send buffer of a client's connection [bytes] (the kernel doubles it): a
+#: client that stops reading is dropped once this much is queued, instead of being
+#: handed a backlog of stale packages (loopback autotuning grows it to megabytes)
+SEND_BUFFER_BYTES = 128 * 1024
 
 
 @dataclass
@@ -58,7 +63,9 @@ class _Session:
     closed: bool = False
     outputs: dict[int, _OutputRecipe] = field(default_factory=dict)
     inputs: dict[int, Recipe] = field(default_factory=dict)
-    next_recipe_id: int = 1
+    # the controller numbers output and input recipes apart, each from 1
+    next_output_id: int = 1
+    next_input_id: int = 1
 
     def send(self, data: bytes) -> None:
         with self.send_lock:
@@ -77,6 +84,7 @@ class RTDEServer(ThreadedTCPServer):
         self._owners: dict[str, _Session] = {}  # input name -> the session that holds it
         self._lock = threading.Lock()
         self.protocol_errors: list[str] = []
+        controller.wanted_outputs = frozenset()
 
     # ------------------------------------------------------------------ streaming
 
@@ -106,14 +114,23 @@ class RTDEServer(ThreadedTCPServer):
                 for n, t in zip(recipe.names, recipe.types, strict=True)
             }
         )
+        # never blocks the motion loop: what the send buffer cannot take at once means the
+        # client stopped reading (a part sent would leave its stream cut mid-package)
         try:
-            _, writable, _ = select.select([], [session.sock], [], 0)
-            if not writable:
-                self._drop(session, "not reading its data (send buffer full)")
-                return
-            session.send(packet)
+            with session.send_lock:
+                sent = session.sock.send(packet, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            sent = 0
         except (OSError, ValueError) as error:  # ValueError: closed by its handler meanwhile
             self._drop(session, f"send failed: {error}")
+            return
+        if sent < len(packet):
+            self._drop(session, f"not reading its data (send buffer full: {sent} of {len(packet)} bytes)")
+
+    def busy(self, sock: socket.socket) -> bool:
+        """A client that streams is active although it only reads."""
+        with self._lock:
+            return any(s.sock is sock and s.started and not s.closed for s in self._sessions)
 
     def drop_clients(self, reason: str = "dropped on request") -> int:
         """Cut every client's connection (a pulled cable, a controller reboot); how many."""
@@ -135,6 +152,7 @@ class RTDEServer(ThreadedTCPServer):
 
     def serve(self, sock: socket.socket, addr: tuple[str, int]) -> None:
         """Answer one client's requests until it leaves."""
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
         session = _Session(sock, f"{addr[0]}:{addr[1]}")
         with self._lock:
             self._sessions.append(session)
@@ -180,12 +198,23 @@ class RTDEServer(ThreadedTCPServer):
                 self._sessions.remove(session)
             for name in [n for n, owner in self._owners.items() if owner is session]:
                 del self._owners[name]
+        self._update_wanted()
+
+    def _update_wanted(self) -> None:
+        """Tell the controller which outputs some client's recipe holds."""
+        with self._lock:
+            sessions = list(self._sessions)
+        self.controller.wanted_outputs = frozenset(
+            name for s in sessions for out in list(s.outputs.values()) for name in out.recipe.names
+        )
 
     def _handle(self, session: _Session, packet: Packet) -> None:
         kind = packet.type
+        if kind != PacketType.DATA_PACKAGE:
+            _log.debug("rtde: %s sent %s (%d bytes)", session.name, packet.name, len(packet.payload))
         if kind == PacketType.REQUEST_PROTOCOL_VERSION:
             version = protocol.decode_request_protocol_version(packet)
-            accepted = version == protocol.PROTOCOL_VERSION
+            accepted = version in (1, protocol.PROTOCOL_VERSION)
             if accepted:
                 session.protocol_version = version
             session.send(protocol.encode_accepted(kind, accepted))
@@ -207,8 +236,9 @@ class RTDEServer(ThreadedTCPServer):
                     f"data package for input recipe {protocol.data_recipe_id(packet)},"
                     f" which this client has not set up (known: {sorted(session.inputs) or 'none'})"
                 )
-            if session.started:
-                self.controller.write_inputs(recipe.decode(packet))
+            # applied whether or not the client started synchronising: a client that only
+            # writes (ur_rtde's RTDEIOInterface) never sends START
+            self.controller.write_inputs(recipe.decode(packet))
         elif kind == PacketType.TEXT_MESSAGE:
             msg = protocol.decode_text_message(packet)
             _log.info("rtde: message from %s (%s): %s", session.name, msg.source, msg.message)
@@ -228,7 +258,7 @@ class RTDEServer(ThreadedTCPServer):
             NOT_FOUND not in types
             and 0 < request.frequency_hz <= max_hz
             and not session.started
-            and session.next_recipe_id < 256
+            and session.next_output_id < 256
         )
         if not ok:
             _log.info(
@@ -239,11 +269,12 @@ class RTDEServer(ThreadedTCPServer):
                 session.started,
             )
             return SetupReply(INVALID_RECIPE_ID, types)
-        recipe_id = session.next_recipe_id
-        session.next_recipe_id += 1
+        recipe_id = session.next_output_id
+        session.next_output_id += 1
         session.outputs[recipe_id] = _OutputRecipe(
             Recipe(recipe_id, request.names, types), 1.0 / request.frequency_hz
         )
+        self._update_wanted()
         return SetupReply(recipe_id, types)
 
     def _setup_inputs(self, session: _Session, packet: Packet) -> SetupReply:
@@ -255,12 +286,12 @@ class RTDEServer(ThreadedTCPServer):
                 else protocol.input_type(n)
                 for n in names
             )
-            if NOT_FOUND in types or IN_USE in types or session.started or session.next_recipe_id >= 256:
+            if NOT_FOUND in types or IN_USE in types or session.started or session.next_input_id >= 256:
                 return SetupReply(INVALID_RECIPE_ID, types)
             for name in names:
                 self._owners[name] = session
-        recipe_id = session.next_recipe_id
-        session.next_recipe_id += 1
+        recipe_id = session.next_input_id
+        session.next_input_id += 1
         session.inputs[recipe_id] = Recipe(recipe_id, names, types)
         return SetupReply(recipe_id, types)
 

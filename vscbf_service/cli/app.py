@@ -81,6 +81,13 @@ def _cmd_bench_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_rtde(args: argparse.Namespace) -> int:
+    from vscbf_service.bench.rtde import bench_rtde
+
+    print(_dump(bench_rtde(seconds=args.seconds, servo_seconds=args.servo_seconds, backend=args.backend)))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -136,6 +143,16 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--frames", type=int, default=300, help="frame pairs per recording (default 300)")
     rep.add_argument("--repeats", type=int, default=5, help="timed plays per side and file (default 5)")
     rep.set_defaults(func=_cmd_bench_replay)
+    rt = bench_sub.add_parser(
+        "rtde",
+        help="the RTDE client beside ur_rtde against the mock robot; the mock's jitter and URScript cost",
+    )
+    rt.add_argument("--seconds", type=float, default=60.0, help="500 Hz streaming to both clients [s]")
+    rt.add_argument("--servo-seconds", type=float, default=10.0,
+                    help="ur_rtde servoJ stream through the mock's URScript interpreter [s]")
+    rt.add_argument("--backend", choices=("mujoco", "kinematic"), default="mujoco",
+                    help="the mock robot's backend (default mujoco)")
+    rt.set_defaults(func=_cmd_bench_rtde)
     # the modules that add subcommands of their own, each with register(subparsers)
     from sim.mock_robot import cli as mock_robot_cli
     from vscbf_service.cli import certs, experiment, recordings, report
