@@ -10,6 +10,7 @@ from typing import Any
 
 from sim.scene.spec import (
     CameraTruthSpec,
+    GripperSpec,
     MarkerSpec,
     ObjectSpec,
     ObstacleSpec,
@@ -146,7 +147,7 @@ def scene_from_mapping(data: Mapping[str, Any], *, file: str | Path | None = Non
     top = r.table(
         data,
         "",
-        ("scene", "table", "camera", "robot", "object", "place", "obstacles"),
+        ("scene", "table", "camera", "robot", "gripper", "object", "place", "obstacles"),
         ("scene", "object", "place", "obstacles"),
     )
     scene = r.table(top["scene"], "scene", ("name", "description"), ("name",))
@@ -268,7 +269,20 @@ def scene_from_mapping(data: Mapping[str, Any], *, file: str | Path | None = Non
                 r.number(ob, key, "yaw_rad", 0.0),
             )
         )
+    g = r.table(top.get("gripper", {}), "gripper", ("fiducial_marker_id", "fiducial_size_m"))
+    default_fiducial = GripperSpec().fiducial
+    assert default_fiducial is not None
+    if g.get("fiducial_marker_id", default_fiducial.marker_id) == -1:
+        gripper = GripperSpec(None)
+    else:
+        gripper = GripperSpec(MarkerSpec(
+            r.integer(g, "gripper", "fiducial_marker_id", default_fiducial.marker_id),
+            r.number(g, "gripper", "fiducial_size_m", default_fiducial.size_m, positive=True),
+        ))
     ids = [obj.marker.marker_id, place.marker.marker_id, *(x.marker.marker_id for x in obstacles)]
+    if gripper.fiducial is not None:
+        if gripper.fiducial.marker_id in ids:
+            raise r.error("gripper.fiducial_marker_id", f"marker id {gripper.fiducial.marker_id} is used twice")
     for i, marker_id in enumerate(ids):
         if marker_id in ids[:i]:
             where = "object" if i == 0 else "place" if i == 1 else f"obstacles[{i - 2}]"
@@ -286,4 +300,5 @@ def scene_from_mapping(data: Mapping[str, Any], *, file: str | Path | None = Non
         tuple(obstacles),
         description,
         str(file) if file is not None else None,
+        gripper,
     )

@@ -23,6 +23,7 @@ from sim.scene.ur3 import (
     ARM_JOINTS,
     CAMERA_NAME,
     GRIPPER_MAX_OPENING_M,
+    TCP_IN_FLANGE_M,
     _fmt,
     _mesh_dir,
     _quat,
@@ -62,6 +63,8 @@ def build_mjcf(scene: SceneSpec, *, texture_dir: Path | None = None) -> str:
     ET.SubElement(asset, "material", name="table", rgba="0.62 0.5 0.38 1")
     ET.SubElement(asset, "material", name="floor", rgba="0.3 0.3 0.32 1")
     markers = [scene.object.marker, scene.place.marker, *(o.marker for o in scene.obstacles)]
+    if scene.gripper.fiducial is not None:
+        markers.append(scene.gripper.fiducial)
     for m in markers:
         ET.SubElement(
             asset,
@@ -191,12 +194,33 @@ def _add_arm(world: ET.Element, scene: SceneSpec) -> None:
         quat=_rpy_quat((-math.pi / 2, 0, 0)),
         gravcomp="1",
     )
-    _add_gripper(tool0)
+    _add_gripper(tool0, scene)
     _add_camera(tool0, scene.camera)
 
 
-def _add_gripper(tool0: ET.Element) -> None:
+def _add_gripper(tool0: ET.Element, scene: SceneSpec) -> None:
     gripper = ET.SubElement(tool0, "body", name="gripper", gravcomp="1")
+    fiducial = scene.gripper.fiducial
+    if fiducial is not None:
+        # the tag's centre at the tool centre point, its face (the plate's +z) towards the camera
+        tcp = np.asarray(TCP_IN_FLANGE_M)
+        n = np.asarray(scene.camera.mount_xyz_m) - tcp
+        n /= np.linalg.norm(n)
+        x = np.array([1.0, 0.0, 0.0]) - n[0] * n
+        x /= np.linalg.norm(x)
+        R = np.column_stack([x, np.cross(n, x), n])
+        half = fiducial.plate_m / 2
+        _geom(
+            gripper,
+            "visual",
+            name="fiducial_marker",
+            type="box",
+            size=f"{half} {half} 0.0005",
+            pos=_fmt(tcp - 0.0005 * n),
+            quat=_fmt(_quat(R)),
+            material=f"tag{fiducial.marker_id}",
+            group="1",
+        )
     _geom(
         gripper,
         "collision",

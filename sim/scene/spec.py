@@ -98,6 +98,19 @@ class ObstacleSpec:
 
 
 @dataclass(frozen=True)
+class GripperSpec:
+    """The gripper's fiducial: a small tag on a thin tab between the fingertips.
+
+    Its centre is the tool centre point (:data:`sim.scene.ur3.TCP_IN_FLANGE_M`) and it faces
+    the camera, so the image of its centre is y_ξ (MATH.md §10), found from the image
+    (:mod:`vscbf_service.perception.end_effector`). ``fiducial_marker_id`` None: no fiducial.
+    The tab is visual only (it never touches anything).
+    """
+
+    fiducial: MarkerSpec | None = MarkerSpec(9, 0.01)
+
+
+@dataclass(frozen=True)
 class RobotSpec:
     """Start pose and the speedj acceleration of the arm."""
 
@@ -128,6 +141,7 @@ class SceneSpec:
     obstacles: tuple[ObstacleSpec, ...]
     description: str = ""
     file: str | None = field(default=None, compare=False)
+    gripper: GripperSpec = GripperSpec()
 
     @property
     def obstacle_ids(self) -> tuple[int, ...]:

@@ -133,6 +133,9 @@ GRIPPER_MAX_OPENING_M = 0.09
 _PALM_LENGTH_M = 0.04
 _FINGER_LENGTH_M = 0.06
 _FINGER_THICKNESS_M = 0.008
+#: the tool centre point in the flange frame [m]: between the fingertips, 1 cm inside their
+#: ends (the grasp point); y_ξ is its image (MATH.md §10)
+TCP_IN_FLANGE_M = (0.0, 0.0, _PALM_LENGTH_M + _FINGER_LENGTH_M - 0.01)
 
 
 def _fmt(values: Sequence[float] | np.ndarray) -> str:

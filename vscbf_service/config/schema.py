@@ -133,6 +133,14 @@ class CameraConfig:
     height_px: int = 480
     #: y_ξ, the constant pixel of the end effector in the image [px]
     end_effector_px: Vector = _vec(2, (320.0, 330.0))
+    #: the gripper's fiducial (AprilTag 36h11 id) whose centre is y_ξ, measured from the
+    #: image over the first ``end_effector_frames`` frames of a run; -1: none, y_ξ is
+    #: ``end_effector_px`` (a camera that cannot see a fiducial)
+    end_effector_fiducial_id: int = -1
+    end_effector_frames: int = 10
+    #: y_ξ's spread over those frames, and its later sightings, must stay within this [px]:
+    #: more is a fault (the camera slipped on its mount)
+    end_effector_tolerance_px: float = 3.0
     nominal: CameraPhysicalConfig = field(default_factory=CameraPhysicalConfig)
     bounds: CameraBoundsConfig = field(default_factory=CameraBoundsConfig)
 
@@ -161,6 +169,10 @@ class CameraConfig:
                         f"[{lo}, {hi}] does not contain the nominal value "
                         f"{key}.nominal.{name}[{i}] = {value}",
                     )
+        if self.end_effector_frames < 1:
+            raise ctx.error(f"{key}.end_effector_frames", f"must be >= 1, got {self.end_effector_frames}")
+        if self.end_effector_tolerance_px <= 0:
+            raise ctx.error(f"{key}.end_effector_tolerance_px", "must be > 0")
         u, v = self.end_effector_px
         if not (0 <= u < self.width_px and 0 <= v < self.height_px):
             raise ctx.error(f"{key}.end_effector_px", f"({u}, {v}) is outside the image")
@@ -231,6 +243,9 @@ class FilterConfig:
     slack_weight: float = 1e4
     #: obstacle rows kept in the QP (more visible obstacles are refused)
     max_obstacles: int = 4
+    #: field of view (MATH.md §8, `exact` mode): the target's pixel stays this far from the
+    #: image border [px]; 0: no rows
+    fov_margin_px: float = 20.0
     eps_abs: float = 1e-4
     eps_rel: float = 1e-4
     #: OSQP iteration cap; an iterate that reaches it is checked and scaled like any other
@@ -242,6 +257,8 @@ class FilterConfig:
                 raise ctx.error(f"{key}.{name}", f"must be > 0, got {getattr(self, name)}")
         if not 1 <= self.max_obstacles <= 16:
             raise ctx.error(f"{key}.max_obstacles", f"must be in [1, 16], got {self.max_obstacles}")
+        if self.fov_margin_px < 0:
+            raise ctx.error(f"{key}.fov_margin_px", f"must be >= 0, got {self.fov_margin_px}")
         if self.max_iter < 10:
             raise ctx.error(f"{key}.max_iter", f"must be >= 10, got {self.max_iter}")
 
