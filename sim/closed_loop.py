@@ -37,6 +37,7 @@ from vscbf_service.control.kinematics import UR3Kinematics
 from vscbf_service.errors import VscbfError
 from vscbf_service.frame import Frame
 from vscbf_service.perception import Perception, PerceptionResult, PointResult
+from vscbf_service.perception.end_effector import EndEffectorPixel, EndEffectorReading, SelfMask
 from vscbf_service.perception.measurements import (
     FEATURE_EXTENT,
     FeatureTracker,
@@ -156,6 +157,46 @@ class ClosedLoop:
         #: the tracked point on the object's marker, through a corner of its black square
         self.features = FeatureTracker(self.size_px)
         self._corner_local_m: np.ndarray | None = None
+        cam = cfg.camera
+        #: y_ξ: measured from the gripper's fiducial (:meth:`calibrate_end_effector`) or given
+        self.end_effector = EndEffectorPixel(
+            cam.end_effector_fiducial_id, cam.end_effector_frames, cam.end_effector_tolerance_px,
+            cam.end_effector_px,
+        )
+        self.end_effector_reading: EndEffectorReading | None = None
+        #: cycles whose fiducial sighting was beyond the tolerance of y_ξ (the camera slipped)
+        self.slipped_cycles = 0
+
+    def calibrate_end_effector(self, max_frames: int | None = None) -> EndEffectorReading:
+        """Hold the arm still and measure y_ξ over the first frames; give it to the core.
+
+        Also takes the gripper's silhouette from the same frames (``camera.self_mask_depth_m``).
+        Raises :class:`VscbfError` when the fiducial is not seen often enough or its
+        sightings spread beyond the tolerance.
+        """
+        ee = self.end_effector
+        cam = self.cfg.camera
+        limit = max_frames if max_frames is not None else 3 * cam.end_effector_frames
+        frames: list[Frame] = []
+        reading = EndEffectorReading("unseen", None)
+        for _ in range(limit):
+            if ee.measured and len(frames) >= cam.end_effector_frames:
+                break
+            self.cycle("calibrate", u_reference=np.zeros(6))
+            if self.last_frame is not None:
+                frames.append(self.last_frame)
+            reading = self.end_effector_reading or reading
+            if reading.status == "spread":
+                raise VscbfError(reading.cause(cam.end_effector_tolerance_px))
+        if not ee.measured or ee.y_px is None:
+            raise VscbfError(
+                f"the gripper's fiducial (id {ee.fiducial_id}) was seen fully in "
+                f"{reading.sightings} of {limit} frames, {cam.end_effector_frames} needed"
+            )
+        self.core.set_end_effector_px(ee.y_px)
+        if cam.self_mask_depth_m > 0 and frames:
+            self.perception.self_mask = SelfMask.from_frames(frames, cam.self_mask_depth_m)
+        return EndEffectorReading("measured", ee.y_px, reading.sightings, ee.spread_px)
 
     def track(self, which: str) -> None:
         """Track the object's (``"object"``) or the place's (``"place"``) marker from now on."""
@@ -256,6 +297,12 @@ class ClosedLoop:
         t_cycle = time.perf_counter()
         result = self.perceive()
         c_meas, t_meas = time.process_time(), time.perf_counter()
+        ee = self.end_effector_reading = self.end_effector.observe(result.detections)
+        if ee.status == "measured":
+            self.core.set_end_effector_px(ee.y_px)  # type: ignore[arg-type]
+        slipped = ee.cause(self.cfg.camera.end_effector_tolerance_px) if ee.status == "slipped" else ""
+        if slipped:
+            self.slipped_cycles += 1
         if plan_with is not None:
             plan = plan_with.step(self.sim.time_s, self.q, result, self.last_frame)
             if plan.reset_target:
@@ -270,6 +317,8 @@ class ClosedLoop:
             point = result.target if self.tracked == "object" else result.place
             target = self.feature(point)
         obstacles = obstacle_measurements(result, self.obstacle_names, self.size_px)
+        if phase == "calibrate":  # the arm is held while y_ξ and the gripper's silhouette are measured
+            obstacles = {}
         if self.noise is not None:
             target, obstacles = self.noise(target, obstacles)
         c0, t0 = time.process_time(), time.perf_counter()
@@ -299,6 +348,9 @@ class ClosedLoop:
         except VscbfError as error:  # refused measurement: fail closed
             u = np.zeros(6)
             reason = f"{type(error).__name__}: {error}"
+        if slipped:  # the camera moved on its mount: y_ξ is no longer known, stop
+            u = np.zeros(6)
+            reason = f"end_effector_slipped: {slipped}"
         try:
             self.robot.speedj(u.tolist(), self.settings.accel_rad_s2, self.settings.command_time_s)
         except CommandRefusedError as error:

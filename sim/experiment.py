@@ -96,6 +96,7 @@ def run_paper_task(
     # every phase has its own time-out; this bounds the whole run on top of them
     limit_s = cfg.loop.excitation_s + s.place_excitation_s + 2 * s.servo_timeout_s + 6 * s.move_timeout_s + 10
     try:
+        calibration = loop.calibrate_end_effector()
         while not task.finished and loop.sim.time_s < limit_s:
             loop.cycle("", plan_with=task)
         for _ in range(max(1, round(0.3 / loop.dt))):  # settle with the arm held still
@@ -138,6 +139,10 @@ def run_paper_task(
         "failure": failure,
         "per_frame_median_ms": frame_costs(st),
         "finding": _finding(st, loop.contacts),
+        "end_effector_px": calibration.y_px,
+        "end_effector_spread_px": calibration.spread_px,
+        "end_effector_source": "given" if loop.end_effector.fiducial_id < 0 else "fiducial",
+        "end_effector_slipped_cycles": loop.slipped_cycles,
         **object_placement(loop),
     }
     return TaskResult(summary, record)

@@ -107,7 +107,7 @@ class GripperSpec:
     The tab is visual only (it never touches anything).
     """
 
-    fiducial: MarkerSpec | None = MarkerSpec(9, 0.006)
+    fiducial: MarkerSpec | None = MarkerSpec(9, 0.004)
 
 
 @dataclass(frozen=True)

@@ -141,6 +141,9 @@ class CameraConfig:
     #: y_ξ's spread over those frames, and its later sightings, must stay within this [px]:
     #: more is a fault (the camera slipped on its mount)
     end_effector_tolerance_px: float = 3.0
+    #: the gripper's silhouette: pixels nearer than this [m] in those first frames are the
+    #: gripper's and take no part in obstacle segmentation; 0: no silhouette
+    self_mask_depth_m: float = 0.15
     nominal: CameraPhysicalConfig = field(default_factory=CameraPhysicalConfig)
     bounds: CameraBoundsConfig = field(default_factory=CameraBoundsConfig)
 
@@ -173,6 +176,8 @@ class CameraConfig:
             raise ctx.error(f"{key}.end_effector_frames", f"must be >= 1, got {self.end_effector_frames}")
         if self.end_effector_tolerance_px <= 0:
             raise ctx.error(f"{key}.end_effector_tolerance_px", "must be > 0")
+        if self.self_mask_depth_m < 0:
+            raise ctx.error(f"{key}.self_mask_depth_m", f"must be >= 0, got {self.self_mask_depth_m}")
         u, v = self.end_effector_px
         if not (0 <= u < self.width_px and 0 <= v < self.height_px):
             raise ctx.error(f"{key}.end_effector_px", f"({u}, {v}) is outside the image")

@@ -132,6 +132,15 @@ class ControlCore:
             self.image_size_px, name=name,
         )
 
+    def set_end_effector_px(self, y_xi_px: np.ndarray) -> None:
+        """Use ``y_xi_px`` as y_ξ from now on (measured from the image, MATH.md §10) [px]."""
+        y = np.asarray(y_xi_px, dtype=float)
+        w, h = self.image_size_px
+        if y.shape != (2,) or not np.all(np.isfinite(y)) or not (0 <= y[0] < w and 0 <= y[1] < h):
+            raise MeasurementError(f"y_xi must be a finite pixel inside the {w}x{h} image, got {y}", what="y_xi")
+        self.y_xi = y.copy()
+        self.filter.y_xi = y.copy()
+
     def reset_target(self) -> None:
         """Forget the target estimator (a new feature point is tracked next)."""
         self.target = None

@@ -43,6 +43,7 @@ from collections.abc import Sequence
 from typing import Protocol
 
 from vscbf_service.frame import Frame
+from vscbf_service.perception.end_effector import SelfMask
 from vscbf_service.perception.depth import feature_point
 from vscbf_service.perception.markers import detect_in_regions, detect_markers
 from vscbf_service.perception.obstacles import fit_support_plane, obstacle_observation
@@ -138,6 +139,9 @@ class Perception:
         self.searcher = searcher
         #: frames whose own whole-frame search ran (inline periodic ones included)
         self.whole_frame_searches = 0
+        #: the gripper's silhouette (:class:`~vscbf_service.perception.end_effector.SelfMask`):
+        #: its pixels take no part in the support plane and the obstacle regions
+        self.self_mask: SelfMask | None = None
 
     @property
     def tracked(self) -> tuple[MarkerDetection, ...]:
@@ -171,8 +175,11 @@ class Perception:
         self._hints = detections
         by_id = {d.marker_id: d for d in detections}
         plane: InverseDepthPlane | None = None
+        scene = frame
+        if self.self_mask is not None and any(i in by_id for i in self.obstacle_ids):
+            scene = self.self_mask.apply(frame)
         if any(i in by_id for i in self.obstacle_ids):
-            plane = fit_support_plane(frame, cfg, None if fresh else self._plane)
+            plane = fit_support_plane(scene, cfg, None if fresh else self._plane)
         self._plane = plane
         obstacles = []
         for marker_id in self.obstacle_ids:
@@ -180,7 +187,7 @@ class Perception:
             if det is None:
                 obstacles.append(ObstacleResult(marker_id, Outcome.LOST))
                 continue
-            obs = obstacle_observation(frame, det, plane=plane, config=cfg)
+            obs = obstacle_observation(scene, det, plane=plane, config=cfg)
             if isinstance(obs, Outcome):
                 obstacles.append(ObstacleResult(marker_id, obs, det))
             else:
