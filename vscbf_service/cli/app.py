@@ -118,12 +118,12 @@ def build_parser() -> argparse.ArgumentParser:
     svc.set_defaults(func=_cmd_bench_service)
     # the modules that add subcommands of their own, each with register(subparsers)
     from sim.mock_robot import cli as mock_robot_cli
-    from vscbf_service.cli import experiment, recordings, report
+    from vscbf_service.cli import calibrate, experiment, recordings, report
     from vscbf_service.dashboard import cli as dashboard_cli
     from vscbf_service.runtime import run_cli
 
     experiment.register_bench(bench_sub)
-    for module in (run_cli, experiment, mock_robot_cli, recordings, report, dashboard_cli):
+    for module in (run_cli, experiment, calibrate, mock_robot_cli, recordings, report, dashboard_cli):
         module.register(sub)
     return parser
 

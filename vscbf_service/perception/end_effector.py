@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from vscbf_service.frame import Frame
+from vscbf_service.perception.markers import detect_markers
 from vscbf_service.perception.results import MarkerDetection
 
 Status = Literal["given", "measuring", "measured", "unseen", "ok", "slipped", "spread"]
@@ -173,3 +174,26 @@ class SelfMask:
         depth[self.mask] = np.nan
         depth.flags.writeable = False
         return dataclasses.replace(frame, depth_m=depth)
+
+
+def measure_end_effector(
+    frames: Iterable[Frame], fiducial_id: int, n_frames: int, tolerance_px: float, *, max_frames: int | None = None
+) -> tuple[EndEffectorReading, int]:
+    """y_ξ from a stream of frames (full-resolution detection): the reading and the frames read.
+
+    Reads until ``n_frames`` fully visible sightings were had or ``max_frames`` (default
+    3 x ``n_frames``) frames were read. The reading's status is ``measured``, ``spread``
+    (a fault: the sightings disagree) or ``unseen``/``measuring`` (too few sightings).
+    """
+    if fiducial_id < 0:
+        raise ValueError("measuring y_xi needs a fiducial id (camera.end_effector_fiducial_id)")
+    ee = EndEffectorPixel(fiducial_id, n_frames, tolerance_px)
+    limit = max_frames if max_frames is not None else 3 * n_frames
+    reading = EndEffectorReading("unseen", None)
+    read = 0
+    for frame in frames:
+        read += 1
+        reading = ee.observe(detect_markers(frame, scale=1.0))
+        if reading.status in ("measured", "spread") or read >= limit:
+            break
+    return reading, read

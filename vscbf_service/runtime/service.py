@@ -68,6 +68,7 @@ from vscbf_service.control.kinematics import UR3Kinematics
 from vscbf_service.errors import RobotConnectionError, VscbfError
 from vscbf_service.frame import Frame
 from vscbf_service.perception import Outcome, Perception, PerceptionConfig, PerceptionResult
+from vscbf_service.perception.end_effector import EndEffectorPixel, SelfMask
 from vscbf_service.perception.marker_search import BackgroundMarkerSearch
 from vscbf_service.perception.measurements import obstacle_measurements
 from vscbf_service.record.run_dir import SUMMARY_FILE, write_run_metadata
@@ -175,6 +176,12 @@ class Service:
         self.camera_thread = CameraThread(camera, self.slot, pace_hz=pace_hz, clock=clock)
         self.writer = BackgroundWriter(self.run_dir)
         self.images = ImageWorker(telemetry, cfg.camera.end_effector_px) if telemetry is not None else None
+        cam = cfg.camera
+        #: y_ξ: measured from the gripper's fiducial over the first frames (the arm held), or given
+        self.end_effector = EndEffectorPixel(cam.end_effector_fiducial_id, cam.end_effector_frames,
+                                             cam.end_effector_tolerance_px, cam.end_effector_px)
+        self._calibration_frames: list[Frame] = []
+        self._calibration_tries = 0
         self.stats = ServiceStats()
         self.fault: Fault | None = None
         self.paused = False
@@ -532,6 +539,8 @@ class Service:
                                                              2.0 * self.dt)
         self._last_cycle_s = t0
         result = self.perception(frame)
+        if not self._end_effector(frame, result):
+            return
         obstacles = obstacle_measurements(result, self.obstacle_names, self.size_px)
         bad_depth = [self.obstacle_names[o.marker_id] for o in result.obstacles
                      if o.outcome is Outcome.MISSING_DEPTH]
@@ -599,6 +608,66 @@ class Service:
                 if self.fault is not None and self.fault.kind in _CYCLE_FAULTS:
                     self._clear_fault()
         self._after(frame, arrival_s, state, result, plan, step, u, reason, plan.target, obstacles, t0)
+
+    def _end_effector(self, frame: Frame, result: PerceptionResult) -> bool:
+        """Measure y_ξ over the first frames (the arm held still), then check every sighting.
+
+        False: the cycle ends here (still measuring, or a fault: the fiducial's sightings
+        spread beyond the tolerance, it is not seen, or it moved: the camera slipped).
+        """
+        ee, cam = self.end_effector, self.cfg.camera
+        tol = cam.end_effector_tolerance_px
+        reading = ee.observe(result.detections)
+        if reading.status == "given" and self.perception.self_mask is None and cam.self_mask_depth_m > 0:
+            if len(self._calibration_frames) < cam.end_effector_frames:
+                self._calibration_frames.append(frame)
+                if self._moving:
+                    self._stop_arm("measuring the gripper's silhouette")
+                return False
+            self._take_self_mask()
+            return True
+        if reading.status == "measured":
+            self._calibration_frames.append(frame)
+            assert reading.y_px is not None
+            self.core.set_end_effector_px(reading.y_px)
+            if self.images is not None:
+                self.images.end_effector_px = tuple(float(v) for v in reading.y_px)
+            self._take_self_mask()
+            self.event("end_effector", f"y_xi measured: ({reading.y_px[0]:.2f}, {reading.y_px[1]:.2f}) px, "
+                       f"spread {reading.spread_px:.2f} px over {reading.sightings} frames",
+                       y_xi_px=reading.y_px, spread_px=reading.spread_px, frames=reading.sightings)
+            return False  # the next frame starts the task
+        if reading.status in ("measuring", "unseen", "spread") and not ee.measured:
+            self._calibration_tries += 1
+            if self._moving:
+                self._stop_arm("measuring y_xi")
+            if reading.status == "measuring":
+                self._calibration_frames.append(frame)
+            if reading.fault:
+                self._end_effector_fault("end_effector_spread", reading.cause(tol))
+            elif self._calibration_tries > 3 * cam.end_effector_frames:
+                self._end_effector_fault(
+                    "end_effector_unseen",
+                    f"the gripper's fiducial (id {ee.fiducial_id}) was seen fully in {reading.sightings} of "
+                    f"{self._calibration_tries} frames, {cam.end_effector_frames} needed to measure y_xi")
+            return False
+        if reading.status == "slipped":
+            self._end_effector_fault("end_effector_slipped", reading.cause(tol))
+            return False
+        return True
+
+    def _take_self_mask(self) -> None:
+        depth = self.cfg.camera.self_mask_depth_m
+        if depth > 0 and self._calibration_frames:
+            self.perception.self_mask = SelfMask.from_frames(self._calibration_frames, depth)
+        self._calibration_frames = []
+
+    def _end_effector_fault(self, kind: str, cause: str) -> None:
+        """y_ξ cannot be trusted: stop, an event with the cause, and the task fails."""
+        self._enter_fault(kind, cause, self.clock())
+        if not self.task.finished:
+            self.task.fail(cause, self._task_time_s)
+            self._drain_task_events()
 
     def _idle_step(self, phase: str, reason: str) -> ControlStep:
         """A zero command that reports no constraint (a cycle whose inputs were refused)."""
