@@ -23,7 +23,8 @@ def test_gain_presets():
     assert np.diag(paper.controller.B) == pytest.approx([5e-7, 5e-7])
     assert paper.estimator.gamma == 18000.0 and paper.estimator.scaling == "none"
     assert paper.estimator.K[0][0] == 0.004
-    assert (paper.filter.lambda_m_per_px2, paper.filter.d_s_m) == (1e-5, 0.08)
+    # λ is the paper's; d_s re-derived for the tilted camera (issue 13: the fingertips are up to 0.149 m deep)
+    assert (paper.filter.lambda_m_per_px2, paper.filter.d_s_m) == (1e-5, 0.15)
     assert tuned.controller.B != paper.controller.B
     with pytest.raises(VscbfError, match="known: paper, tuned"):
         preset_config("fast")
