@@ -201,7 +201,7 @@ def place_obstacles_on_path(
     cfg: VscbfConfig,
     scenario: KinematicScenario,
     fractions: Sequence[float] = (0.3, 0.6),
-    depth_m: float = 0.05,
+    depth_m: float = 0.12,
     radius_px: float = 40.0,
     kinematics: UR3Kinematics | None = None,
 ) -> KinematicScenario:
@@ -210,7 +210,10 @@ def place_obstacles_on_path(
     Runs the loop without a filter and no obstacles, then places obstacle i on the
     ray through the end effector's pixel y_ξ, ``depth_m`` in front of the camera, at
     the moment the servo phase is ``fractions[i]`` of the way to the goal. An
-    unfiltered run then drives each h_i to λ(−r_O²) + depth − d_s < 0.
+    unfiltered run then drives each h_i to λ(−r_O²) + depth − d_s < 0. The depth is
+    inside d_s (0.15 m) but beyond the blind range, 0.12 m: with the camera tilted
+    towards the gripper (issue 13) a point 5 cm from the lens on y_ξ's ray was out of view
+    until the camera was nearly there, so `exact` never saw it.
     """
     kin = kinematics if kinematics is not None else UR3Kinematics(cfg.robot.flange_frame)
     free = dataclasses.replace(scenario, obstacles=())
@@ -255,7 +258,9 @@ def scenario_for_camera(
     obstacles, two are placed across the unfiltered path (:func:`place_obstacles_on_path`).
     """
     kin = kinematics if kinematics is not None else UR3Kinematics(cfg.robot.flange_frame)
-    target = np.array([-0.385, -0.135, 0.0])
+    # seen at the nominal camera's centre from Q_START; every camera of the box sees it >= 80 px
+    # inside the image (re-derived for the tilted mounting, issue 13)
+    target = np.array([-0.168, -0.112, 0.0])
     scenario = KinematicScenario(camera, Q_START.copy(), target, np.array([461.0, 460.0]))
     return place_obstacles_on_path(cfg, scenario, kinematics=kin) if with_obstacles else scenario
 

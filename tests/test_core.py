@@ -93,5 +93,7 @@ def test_sighting_box_contains_the_truth_for_any_camera_in_the_box():
         assert box.contains(cm.theta_from_physical(cam, point), tol=1e-9)
         widths.append(np.mean(box.hi - box.lo))
     assert len(widths) > 100
-    # and it is tighter than the workspace box
-    assert np.median(widths) < 0.5 * np.mean(core.box.hi - core.box.lo)
+    # and it is tighter than the workspace box (median width ratio 0.46 with the camera looking
+    # straight down, 0.50 with it tilted 0.6 rad towards the gripper: the interval enclosure of
+    # the mounting's rotation is wider about -0.6 rad than about 0; issue 13)
+    assert np.median(widths) < 0.6 * np.mean(core.box.hi - core.box.lo)

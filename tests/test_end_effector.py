@@ -94,8 +94,8 @@ def test_calibrate_command_prints_the_configuration_line(capsys):
 
 def test_calibrate_command_refuses_a_config_without_fiducial(tmp_path, capsys):
     cfg = tmp_path / "c.toml"
-    cfg.write_text('extends = "%s"\n[camera]\nend_effector_fiducial_id = -1\n' % (
-        os.path.join(os.path.dirname(__file__), "..", "config", "sim.toml")))
+    base = os.path.join(os.path.dirname(__file__), "..", "config", "sim.toml")
+    cfg.write_text(f'extends = "{base}"\n[camera]\nend_effector_fiducial_id = -1\n')
     assert vscbf_main(["calibrate", "end-effector", "--config", str(cfg)]) == 2
     assert "no fiducial" in capsys.readouterr().err
 
@@ -107,7 +107,8 @@ def test_closed_loop_measures_y_xi_and_stops_when_the_camera_slips():
     try:
         reading = loop.calibrate_end_effector()
         assert reading.status == "measured" and reading.spread_px < 0.5
-        assert loop.core.y_xi == pytest.approx(reading.y_px) and loop.core.filter.y_xi == pytest.approx(reading.y_px)
+        assert loop.core.y_xi == pytest.approx(reading.y_px)
+        assert loop.core.filter.y_xi == pytest.approx(reading.y_px)
         assert loop.perception.self_mask is not None and loop.perception.self_mask.pixels > 1000
         out = loop.cycle("excite", u_reference=np.full(6, 0.05))
         assert out.step is not None and out.step.ok and np.any(out.step.u) and not loop.stats.reasons

@@ -280,9 +280,8 @@ def scene_from_mapping(data: Mapping[str, Any], *, file: str | Path | None = Non
             r.number(g, "gripper", "fiducial_size_m", default_fiducial.size_m, positive=True),
         ))
     ids = [obj.marker.marker_id, place.marker.marker_id, *(x.marker.marker_id for x in obstacles)]
-    if gripper.fiducial is not None:
-        if gripper.fiducial.marker_id in ids:
-            raise r.error("gripper.fiducial_marker_id", f"marker id {gripper.fiducial.marker_id} is used twice")
+    if gripper.fiducial is not None and gripper.fiducial.marker_id in ids:
+        raise r.error("gripper.fiducial_marker_id", f"marker id {gripper.fiducial.marker_id} is used twice")
     for i, marker_id in enumerate(ids):
         if marker_id in ids[:i]:
             where = "object" if i == 0 else "place" if i == 1 else f"obstacles[{i - 2}]"

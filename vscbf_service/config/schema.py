@@ -250,7 +250,7 @@ class FilterConfig:
     max_obstacles: int = 4
     #: field of view (MATH.md §8, `exact` mode): the target's pixel stays this far from the
     #: image border [px]; 0: no rows
-    fov_margin_px: float = 20.0
+    fov_margin_px: float = 10.0
     eps_abs: float = 1e-4
     eps_rel: float = 1e-4
     #: OSQP iteration cap; an iterate that reaches it is checked and scaled like any other

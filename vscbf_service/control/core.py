@@ -22,6 +22,7 @@ from vscbf_service.control.estimator import (
     check_measurement,
     gamma_diagonal,
 )
+from vscbf_service.control.fov import FovTarget
 from vscbf_service.control.intervals import IntervalArray
 from vscbf_service.control.kinematics import FlangeState, UR3Kinematics
 from vscbf_service.control.safety_filter import ConstraintReport, FilterResult, ObstacleRow, SafetyFilter
@@ -58,6 +59,8 @@ class ControlStep(NamedTuple):
     slack: float
     target: EstimatorStatus | None
     obstacles: Mapping[str, EstimatorStatus]
+    #: the field-of-view rows of a servo cycle in ``exact`` mode (h [px]; MATH.md §8)
+    fov: tuple[ConstraintReport, ...] = ()
 
     @property
     def h(self) -> dict[str, float]:
@@ -81,8 +84,11 @@ class ControlCore:
         self.B = gain_matrix(cfg.controller.B)
         self.K = gain_matrix(cfg.estimator.K)
         self.gamma = gamma_diagonal(cfg.estimator.gamma, self.box, cfg.estimator.scaling)
-        self.filter = SafetyFilter(cfg.filter, self.box, self.limits, self.y_xi, self.kin.nq)
+        self.filter = SafetyFilter(
+            cfg.filter, self.box, self.limits, self.y_xi, self.kin.nq, self.image_size_px
+        )
         self.target: AdaptiveEstimator | None = None
+        self._target_fov_box: IntervalArray = self.box
         self.obstacles: dict[str, AdaptiveEstimator] = {}
         self._qdot_applied = np.zeros(self.kin.nq)
 
@@ -137,7 +143,7 @@ class ControlCore:
         y = np.asarray(y_xi_px, dtype=float)
         w, h = self.image_size_px
         if y.shape != (2,) or not np.all(np.isfinite(y)) or not (0 <= y[0] < w and 0 <= y[1] < h):
-            raise MeasurementError(f"y_xi must be a finite pixel inside the {w}x{h} image, got {y}", what="y_xi")
+            raise MeasurementError(f"must be a finite pixel inside the {w}x{h} image, got {y}", what="y_xi")
         self.y_xi = y.copy()
         self.filter.y_xi = y.copy()
 
@@ -193,6 +199,11 @@ class ControlCore:
             y = np.asarray(target.y_px, dtype=float)
             if self.target is None:
                 self.target = self._estimator("target", flange, target)
+                # the field-of-view rows' θ box: refined at the first sighting like an
+                # obstacle's (sound while the target stays fixed in the base frame, as it
+                # does while it is servoed)
+                self._target_fov_box = (self.sighting_box(flange, target)
+                                        if self.cfg.workspace.refine_at_first_sighting else self.box)
             g = None
             if y_d_px is not None:
                 dy = y - np.asarray(y_d_px, dtype=float)
@@ -219,14 +230,18 @@ class ControlCore:
         else:
             u_nom = np.zeros(self.kin.nq)
 
-        result: FilterResult = self.filter.solve(u_nom, P, rows)
+        # Assumption 2 enforced while servoing: the target's pixel stays in the image
+        fov = None
+        if dy is not None and target is not None and self.target is not None:
+            fov = FovTarget(np.asarray(target.y_px, dtype=float), float(target.depth_m), self._target_fov_box)
+        result: FilterResult = self.filter.solve(u_nom, P, rows, fov)
         self._qdot_applied = result.u.copy()
         return ControlStep(
             u=result.u, u_nom=u_nom, ok=result.ok, reason=result.reason, mode=result.mode,
             phase=phase, dy_px=dy, constraints=result.constraints, solver_status=result.status,
             solve_time_s=result.solve_time_s, solver_iterations=result.iterations,
             scaled_by=result.scaled_by, slack=result.slack_total, target=target_status,
-            obstacles=obstacle_status,
+            obstacles=obstacle_status, fov=result.fov,
         )
 
     def command_applied(self, qdot_rad_s: np.ndarray) -> None:

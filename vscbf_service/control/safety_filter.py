@@ -34,6 +34,7 @@ import scipy.sparse as sp
 from vscbf_service.config import FilterConfig
 from vscbf_service.control import cbf
 from vscbf_service.control.camera_model import N_ROW, Y, Y_z
+from vscbf_service.control.fov import FOV_NAMES, FovTarget, fov_barriers, fov_rate_coefficients
 from vscbf_service.control.intervals import IntervalArray
 from vscbf_service.errors import SolverError
 
@@ -86,6 +87,9 @@ class FilterResult(NamedTuple):
     iterations: int
     scaled_by: float
     reason: str = ""
+    #: the field-of-view rows (``exact`` mode with ``filter.fov_margin_px`` > 0 and a target):
+    #: h [px], margin [px/s]
+    fov: tuple[ConstraintReport, ...] = ()
 
     @property
     def slack_total(self) -> float:
@@ -103,6 +107,7 @@ class SafetyFilter:
         speed_limits_rad_s: np.ndarray,
         y_xi_px: np.ndarray,
         n_joints: int = 6,
+        image_size_px: tuple[int, int] = (640, 480),
     ):
         self.cfg = cfg
         self.mode = cfg.mode
@@ -115,7 +120,11 @@ class SafetyFilter:
         self._half3 = self.half.reshape(3, N_ROW)
         self.box_width_norm = float(np.linalg.norm(box.hi - box.lo))
         self.n = n_joints
-        self.m_max = cfg.max_obstacles
+        self.image_size_px = image_size_px
+        self.max_obstacles = cfg.max_obstacles
+        #: field-of-view rows (MATH.md §8) in ``exact`` mode
+        self.n_fov = len(FOV_NAMES) if (cfg.mode == "exact" and cfg.fov_margin_px > 0) else 0
+        self.m_max = cfg.max_obstacles + self.n_fov
         n, m = self.n, self.m_max
         self._iu = slice(0, n)
         self._itau = slice(n, n + _N_TAU)
@@ -293,24 +302,51 @@ class SafetyFilter:
             mode_rhs = -gamma * h
         return h, exact_lin, beta, mode_lin, mode_rhs
 
-    def solve(self, u_nom: np.ndarray, P: np.ndarray, rows: Sequence[ObstacleRow]) -> FilterResult:
-        """Filter û [rad/s] at the motion regressor P(q) with the visible obstacles."""
+    def fov_data(
+        self, P: np.ndarray, target: FovTarget
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The field-of-view rows (MATH.md §8): h [px], the exact row's linear part, β."""
+        h = fov_barriers(target.y_px, self.image_size_px, self.cfg.fov_margin_px)
+        c = fov_rate_coefficients(target.y_px, target.depth_m)
+        exact_lin = (c @ target.box.mid3) @ P
+        beta = (np.abs(c) @ target.box.half3)[:, :_N_TAU]
+        return h, exact_lin, beta
+
+    def solve(
+        self, u_nom: np.ndarray, P: np.ndarray, rows: Sequence[ObstacleRow], fov: FovTarget | None = None
+    ) -> FilterResult:
+        """Filter û [rad/s] at the motion regressor P(q) with the visible obstacles.
+
+        With ``fov`` (the target, in ``exact`` mode with ``filter.fov_margin_px`` > 0) the four
+        field-of-view rows join the QP in the same robust form, over the target's θ box.
+        """
         t0 = time.perf_counter()
         u_nom = np.asarray(u_nom, dtype=float)
         if u_nom.shape != (self.n,) or not np.isfinite(u_nom).all() or not np.isfinite(P).all():
             return self._fail(u_nom, (), t0, "non-finite or malformed nominal command or kinematics")
         k = len(rows)
-        if k > self.m_max:
+        if k > self.max_obstacles:
             return self._fail(
                 u_nom, (), t0,
-                f"{k} obstacles visible but the filter has rows for {self.m_max} (filter.max_obstacles)",
+                f"{k} obstacles visible but the filter has rows for {self.max_obstacles} "
+                "(filter.max_obstacles)",
             )
         h, exact_lin, beta, mode_lin, mode_rhs = self.constraint_data(P, rows)
+        names = [r.name for r in rows]
+        if fov is not None and self.n_fov:
+            fh, flin, fbeta = self.fov_data(P, fov)
+            h = np.concatenate([h, fh])
+            exact_lin = np.vstack([exact_lin, flin])
+            beta = np.vstack([beta, fbeta])
+            mode_lin = np.vstack([mode_lin, flin])
+            mode_rhs = np.concatenate([mode_rhs, -self.cfg.gamma_per_s * fh])
+            names += list(FOV_NAMES)
+            k = len(names)
         P12 = P[:_N_TAU]
         lim = self.limits
         if self.mode == "off":
             u = np.minimum(np.maximum(u_nom, -lim), lim)
-            return self._report(u, u_nom, rows, h, self._exact_margins(u, h, exact_lin, beta, P12),
+            return self._report(u, u_nom, names, h, self._exact_margins(u, h, exact_lin, beta, P12),
                                 mode_rhs, np.zeros(k), t0, "off", 0, 1.0)
 
         # Fill the per-cycle entries of A, l, u, q, P.
@@ -382,9 +418,10 @@ class SafetyFilter:
         self._q[iu] = -2.0 * u_nom
         status_val, status, iterations, x = self._osqp_solve(A[self._gather])
         if status_val not in self._accepted_status or x is None:
-            return self._fail(u_nom, rows, t0, f"OSQP: {status}", h=h, iterations=iterations)
+            return self._fail(u_nom, rows, t0, f"OSQP: {status}", h=h[: len(rows)], iterations=iterations)
         if not np.isfinite(x).all():
-            return self._fail(u_nom, rows, t0, f"OSQP returned non-finite values ({status})", h=h)
+            return self._fail(u_nom, rows, t0, f"OSQP returned non-finite values ({status})",
+                              h=h[: len(rows)])
         u = np.minimum(np.maximum(x[iu], -lim), lim)
 
         # Certify against the exact rows. Row i needs g_i(u) >= f_i with g_i the worst-case
@@ -404,12 +441,12 @@ class SafetyFilter:
                 u = u * scaled_by
                 g = self._exact_margins(u, h, exact_lin, beta, P12)
                 if (g < floor - 1e-7).any():  # cannot happen; fail closed if it does
-                    return self._fail(u_nom, rows, t0, "exact row missed after scaling", h=h)
+                    return self._fail(u_nom, rows, t0, "exact row missed after scaling", h=h[: len(rows)])
         margins = g if self.mode == "exact" else mode_lin @ u - mode_rhs
         # The slack reported is the shortfall of the returned u against the mode's row (the
         # QP's slack variable is only as accurate as the solver's iterate).
         slack = np.maximum(-margins, 0.0)
-        return self._report(u, u_nom, rows, h, margins, mode_rhs, slack, t0, status, iterations,
+        return self._report(u, u_nom, names, h, margins, mode_rhs, slack, t0, status, iterations,
                             scaled_by)
 
     # ---------------------------------------------------------------------------------
@@ -424,7 +461,7 @@ class SafetyFilter:
         self,
         u: np.ndarray,
         u_nom: np.ndarray,
-        rows: Sequence[ObstacleRow],
+        names: Sequence[str],
         h: np.ndarray,
         margins: np.ndarray,
         mode_rhs: np.ndarray,
@@ -438,19 +475,20 @@ class SafetyFilter:
         tol = 10.0 * (self.cfg.eps_abs + self.cfg.eps_rel * np.abs(mode_rhs))
         active = (margins <= tol) & (self.mode != "off")
         reports = tuple(
-            ConstraintReport(row.name, hi, mi, ai, si, bi)
-            for row, hi, mi, ai, si, bi in zip(
-                rows, h.tolist(), margins.tolist(), active.tolist(), slack.tolist(), mode_rhs.tolist(),
+            ConstraintReport(name, hi, mi, ai, si, bi)
+            for name, hi, mi, ai, si, bi in zip(
+                names, h.tolist(), margins.tolist(), active.tolist(), slack.tolist(), mode_rhs.tolist(),
                 strict=True,
             )
         )
         reason = ""
-        if k_neg := [r.name for r, hi in zip(rows, h.tolist(), strict=True) if hi < 0]:
+        if k_neg := [name for name, hi in zip(names, h.tolist(), strict=True) if hi < 0]:
             reason = "h < 0 on " + ", ".join(k_neg)
         if (slack > 1e-9).any():
             reason = (reason + "; " if reason else "") + "slack used"
-        return FilterResult(u, u_nom, self.mode, status, True, reports, time.perf_counter() - t0,
-                            iterations, scaled_by, reason)
+        n_obs = len(names) - (len(FOV_NAMES) if names[-len(FOV_NAMES):] == list(FOV_NAMES) else 0)
+        return FilterResult(u, u_nom, self.mode, status, True, reports[:n_obs], time.perf_counter() - t0,
+                            iterations, scaled_by, reason, reports[n_obs:])
 
     def _fail(
         self,

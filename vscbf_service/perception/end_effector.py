@@ -177,7 +177,8 @@ class SelfMask:
 
 
 def measure_end_effector(
-    frames: Iterable[Frame], fiducial_id: int, n_frames: int, tolerance_px: float, *, max_frames: int | None = None
+    frames: Iterable[Frame], fiducial_id: int, n_frames: int, tolerance_px: float, *,
+    max_frames: int | None = None,
 ) -> tuple[EndEffectorReading, int]:
     """y_ξ from a stream of frames (full-resolution detection): the reading and the frames read.
 

@@ -43,8 +43,8 @@ from collections.abc import Sequence
 from typing import Protocol
 
 from vscbf_service.frame import Frame
-from vscbf_service.perception.end_effector import SelfMask
 from vscbf_service.perception.depth import feature_point
+from vscbf_service.perception.end_effector import SelfMask
 from vscbf_service.perception.markers import detect_in_regions, detect_markers
 from vscbf_service.perception.obstacles import fit_support_plane, obstacle_observation
 from vscbf_service.perception.results import (
