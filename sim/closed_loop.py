@@ -36,7 +36,7 @@ from vscbf_service.control.excitation import excitation_command
 from vscbf_service.control.kinematics import UR3Kinematics
 from vscbf_service.errors import VscbfError
 from vscbf_service.frame import Frame
-from vscbf_service.perception import Perception, PerceptionResult, PointResult
+from vscbf_service.perception import Perception, PerceptionResult, PointResult, detect_markers
 from vscbf_service.perception.end_effector import EndEffectorPixel, EndEffectorReading, SelfMask
 from vscbf_service.perception.measurements import (
     FEATURE_EXTENT,
@@ -185,7 +185,10 @@ class ClosedLoop:
             self.cycle("calibrate", u_reference=np.zeros(6))
             if self.last_frame is not None:
                 frames.append(self.last_frame)
-            reading = self.end_effector_reading or reading
+                if not ee.measured:  # at full resolution: the fiducial is small
+                    reading = ee.observe(detect_markers(self.last_frame, scale=1.0))
+                    if reading.status == "measured":
+                        self.core.set_end_effector_px(reading.y_px)  # type: ignore[arg-type]
             if reading.status == "spread":
                 raise VscbfError(reading.cause(cam.end_effector_tolerance_px))
         if not ee.measured or ee.y_px is None:
@@ -297,9 +300,10 @@ class ClosedLoop:
         t_cycle = time.perf_counter()
         result = self.perceive()
         c_meas, t_meas = time.process_time(), time.perf_counter()
-        ee = self.end_effector_reading = self.end_effector.observe(result.detections)
-        if ee.status == "measured":
-            self.core.set_end_effector_px(ee.y_px)  # type: ignore[arg-type]
+        ee = self.end_effector_reading = (
+            self.end_effector.observe(result.detections) if self.end_effector.measured
+            else EndEffectorReading("measuring", None)  # measured by calibrate_end_effector
+        )
         slipped = ee.cause(self.cfg.camera.end_effector_tolerance_px) if ee.status == "slipped" else ""
         if slipped:
             self.slipped_cycles += 1

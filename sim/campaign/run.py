@@ -110,6 +110,7 @@ def run_trial_arm(job: TrialJob) -> dict[str, Any]:
 
     wall0 = time.perf_counter()
     try:
+        loop.calibrate_end_effector()  # y_ξ from the gripper's fiducial, the arm held
         loop.track("place")
         loop.excite()
         servo = loop.servo("servo_place", y_d, controller=controller)

@@ -17,6 +17,7 @@ from sim.campaign.settings import (
 )
 from sim.kinematic import KinematicScenario, run_kinematic, sample_camera
 from sim.scene import MarkerSpec, ObstacleSpec, SceneSpec
+from sim.scene.ur3 import TCP_IN_FLANGE_M
 from vscbf_service.config import VscbfConfig
 from vscbf_service.control import camera_model as cm
 from vscbf_service.control.kinematics import UR3Kinematics
@@ -69,6 +70,28 @@ def campaign_config(cfg: VscbfConfig, settings: CampaignSettings) -> VscbfConfig
     return dataclasses.replace(cfg, loop=loop)
 
 
+#: the mounting's requirement (issue 13): the tool centre point projects this far inside the image
+TCP_MARGIN_PX = 40.0
+
+
+def _camera_seeing_the_gripper(cfg: VscbfConfig, rng: np.random.Generator) -> cm.CameraTruth:
+    """A camera from Assumption 1's box, mounted so that the tool centre point is in view.
+
+    The box (±2 cm, ±5° at 10 cm from the tool centre point) also holds mountings whose
+    image misses the gripper; they are not the set-up (the camera is adjusted until it sees
+    the gripper, as the paper's is) and are drawn again.
+    """
+    w, h = cfg.camera.width_px, cfg.camera.height_px
+    for _ in range(1000):
+        camera = sample_camera(cfg.camera.bounds, rng)
+        R_c, t_c = camera.extrinsic
+        p = R_c @ TCP_IN_FLANGE_M + t_c
+        u, v = (camera.K @ p)[:2] / p[2]
+        if p[2] > 0 and min(u, v, w - u, h - v) >= TCP_MARGIN_PX:
+            return camera
+    raise RuntimeError("no camera of the box sees the tool centre point")  # pragma: no cover
+
+
 def make_trial(cfg: VscbfConfig, base: SceneSpec, index: int, seed: int, settings: CampaignSettings) -> Trial:
     """Draw trial ``index`` of campaign ``seed`` (``cfg`` at full resolution).
 
@@ -80,11 +103,13 @@ def make_trial(cfg: VscbfConfig, base: SceneSpec, index: int, seed: int, setting
     cfg = campaign_config(cfg, settings)
     rng = _trial_rng(seed, index)
     kin = UR3Kinematics(cfg.robot.flange_frame)
-    camera = sample_camera(cfg.camera.bounds, rng)
+    camera = _camera_seeing_the_gripper(cfg, rng)
     size = (cfg.camera.width_px, cfg.camera.height_px)
-    start_yaw = math.atan2(-0.41, -0.91)  # the scene's start pose: tool x along (−0.91, −0.41)
+    R_start = kin.state(np.array(base.robot.start_q_rad)).R
+    start_yaw = math.atan2(R_start[1, 0], R_start[0, 0])  # the scene's start pose: its tool x axis
     nominal = cm.CameraTruth.from_config(cfg.camera.nominal)
     K_inv = np.linalg.inv(nominal.K)
+    R_fc = cm.rpy_matrix(nominal.mount_rpy_rad)
     y_d2 = np.array(Y_D2_PX)
     for _ in range(500):
         xy = np.array(base.place.xy_m) + rng.uniform(-1, 1, 2) * settings.object_jitter_m
@@ -94,8 +119,13 @@ def make_trial(cfg: VscbfConfig, base: SceneSpec, index: int, seed: int, setting
         if np.linalg.norm(y0 - y_d2) < settings.start_offset_px:
             continue
         R = down_rotation(start_yaw + rng.uniform(-0.4, 0.4))
-        depth = rng.uniform(*settings.start_height_m) - 0.02
-        p_cam = marker - R @ (depth * (K_inv @ np.array([y0[0], y0[1], 1.0])))
+        # the nominal camera's ray through y0 (base frame); the flange at the drawn height
+        ray = R @ R_fc @ (K_inv @ np.array([y0[0], y0[1], 1.0]))
+        if ray[2] > -0.2:
+            continue
+        p_flange_z = rng.uniform(*settings.start_height_m)
+        depth = (p_flange_z + (R @ nominal.mount_xyz_m)[2] - marker[2]) / -ray[2]
+        p_cam = marker - depth * ray
         p = p_cam - R @ nominal.mount_xyz_m
         q0 = solve_ik(kin, np.array(base.robot.start_q_rad), p, R)
         if q0 is None or np.any(np.abs(q0 - np.array(base.robot.start_q_rad)) > 2.0):
