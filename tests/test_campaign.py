@@ -1,3 +1,4 @@
+import json
 import math
 import os
 
@@ -27,7 +28,9 @@ from vscbf_service.control import camera_model as cm
 from vscbf_service.control.cbf import ObstacleMeasurement, barrier
 from vscbf_service.control.core import PointMeasurement
 from vscbf_service.control.kinematics import UR3Kinematics
+from vscbf_service.errors import VscbfError
 from vscbf_service.frame import Frame, Intrinsics
+from vscbf_service.jsonable import jsonable
 
 CFG = preset_config("tuned")
 BASE = load_scene("paper")
@@ -191,3 +194,31 @@ def test_hundred_trial_campaign(tmp_path):
             "finding: obstacles hit by exact had no h_i when touched (not in the image or inside the "
             "camera's blind range); h >= 0 held while the true clearance reached zero (docs/campaign.md)"
         )
+
+
+def _without_wall_times(path):
+    rows = json.loads(path.read_text())
+    for r in rows:
+        r.pop("wall_time_s")
+    return rows
+
+
+def test_dask_executor_on_a_local_cluster_gives_the_local_pools_results(tmp_path, capsys):
+    pytest.importorskip("dask.distributed")
+    s = CampaignSettings(servo_timeout_s=1.0)
+    kw = dict(trials=1, seed=0, jobs=2, settings=s, arms=("off",))
+    pool_table = run_campaign(**kw, out_dir=tmp_path / "pool", executor="process")
+    progress = capsys.readouterr().err
+    assert "2/2 runs" in progress and "failed" in progress and "eta" in progress
+    dask_table = run_campaign(**kw, out_dir=tmp_path / "dask", executor="dask")  # LocalCluster, 127.0.0.1
+    assert _without_wall_times(tmp_path / "pool" / "trials.json") == _without_wall_times(
+        tmp_path / "dask" / "trials.json")
+    pool_table.pop("wall_time_s"), dask_table.pop("wall_time_s")
+    assert json.dumps(jsonable(pool_table), sort_keys=True) == json.dumps(jsonable(dask_table), sort_keys=True)
+
+
+def test_executor_errors_name_the_choices():
+    with pytest.raises(VscbfError, match="known: process, dask"):
+        run_campaign(1, 0, executor="ray", progress=False)
+    with pytest.raises(VscbfError, match="needs --executor dask"):
+        run_campaign(1, 0, scheduler="tcp://127.0.0.1:8786", progress=False)

@@ -9,7 +9,7 @@ import multiprocessing
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,6 +24,7 @@ from sim.campaign.trials import Trial, _scaled_camera, _trial_rng, campaign_conf
 from sim.scene import load_scene
 from vscbf_service.config import VscbfConfig
 from vscbf_service.control.core import PointMeasurement
+from vscbf_service.errors import VscbfError
 from vscbf_service.jsonable import jsonable
 
 # --------------------------------------------------------------------------- running
@@ -69,7 +70,7 @@ def run_trial_arm(job: TrialJob) -> dict[str, Any]:
     obstacle *blocks the way* when the unfiltered arm's swept gripper, camera and flange
     reach it (clearance ≤ 0). Ground-truth geometry, not any arm's contacts.
     """
-    from sim.closed_loop import ClosedLoop, ExperimentSettings
+    from sim.closed_loop import ClosedLoop, ExperimentSettings, ServoResult
     from sim.experiment import with_mode
     from vscbf_service.record.run_record import RECORD_FILE
 
@@ -110,10 +111,14 @@ def run_trial_arm(job: TrialJob) -> dict[str, Any]:
 
     wall0 = time.perf_counter()
     try:
-        loop.calibrate_end_effector()  # y_ξ from the gripper's fiducial, the arm held
-        loop.track("place")
-        loop.excite()
-        servo = loop.servo("servo_place", y_d, controller=controller)
+        try:
+            loop.calibrate_end_effector()  # y_ξ from the gripper's fiducial, the arm held
+        except VscbfError as error:  # a failed run, not a failed campaign
+            servo = ServoResult(False, math.inf, math.nan, f"y_xi not measured: {error}")
+        else:
+            loop.track("place")
+            loop.excite()
+            servo = loop.servo("servo_place", y_d, controller=controller)
     finally:
         loop.close()
     st = loop.stats
@@ -144,26 +149,68 @@ def run_trial_arm(job: TrialJob) -> dict[str, Any]:
     }
 
 
-def _progress(done: int, total: int, t0: float) -> None:
+def _progress(done: int, total: int, t0: float, failures: int = 0) -> None:
+    """One line on stderr: runs done, failures (runs that did not reach the goal), ETA."""
     width = 30
     frac = done / total if total else 1.0
     elapsed = time.perf_counter() - t0
     eta = elapsed / done * (total - done) if done else math.nan
     bar = "#" * round(width * frac) + "." * (width - round(width * frac))
-    sys.stderr.write(f"\r[{bar}] {done}/{total} runs, {elapsed:.0f} s elapsed, eta {eta:.0f} s ")
+    sys.stderr.write(f"\r[{bar}] {done}/{total} runs, {failures} failed, {elapsed:.0f} s elapsed, "
+                     f"eta {eta:.0f} s ")
     sys.stderr.flush()
     if done == total:
         sys.stderr.write("\n")
 
 
+#: where the runs go: worker processes on this machine, or a dask.distributed cluster
+EXECUTORS = ("process", "dask")
+
+
+def _run_dask(work: list[TrialJob], scheduler: str | None, jobs: int) -> Iterator[dict[str, Any]]:
+    """Run the jobs on a dask.distributed cluster (``scheduler``: its address; None: a
+    LocalCluster of ``jobs`` single-threaded worker processes on 127.0.0.1), as they finish."""
+    try:
+        from dask.distributed import Client, LocalCluster, as_completed
+    except ImportError as error:  # an optional dependency
+        raise VscbfError("the dask executor needs dask.distributed (pip install 'vscbf[cluster]')") from error
+    cluster = None
+    if scheduler is None:
+        cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None)
+        client = Client(cluster)
+    else:
+        client = Client(scheduler)
+    try:
+        client.run(_worker_init)
+        # pure=False: every job runs (no result cache keyed on its arguments); one task each
+        futures = client.map(run_trial_arm, work, pure=False)
+        for future in as_completed(futures):
+            yield future.result()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
 def run_campaign(
     trials: int, seed: int, *, out_dir: Path | None = None, jobs: int | None = None,
     settings: CampaignSettings | None = None, preset: str = "tuned", arms: Sequence[str] = ARMS,
-    progress: bool = True,
+    progress: bool = True, executor: str = "process", scheduler: str | None = None,
 ) -> dict[str, Any]:
-    """Run ``trials`` trials of every arm (in parallel over ``jobs`` processes); returns the table."""
+    """Run ``trials`` trials of every arm; returns the table.
+
+    ``executor``: ``process`` (``jobs`` worker processes here) or ``dask`` (a
+    dask.distributed cluster at ``scheduler``, e.g. ``tcp://HOST:8786``; without one a
+    LocalCluster of ``jobs`` workers on 127.0.0.1). Every run is deterministic in its
+    trial and arm, so the results do not depend on the executor or the order of completion.
+    """
     from sim.experiment import preset_config
 
+    if executor not in EXECUTORS:
+        raise VscbfError(f"unknown executor {executor!r} (known: {', '.join(EXECUTORS)})")
+    if scheduler is not None and executor != "dask":
+        raise VscbfError("--scheduler needs --executor dask")
     s = settings or CampaignSettings()
     cfg = preset_config(preset)
     base = load_scene("paper")
@@ -171,21 +218,32 @@ def run_campaign(
     work = [TrialJob(t, arm, s, cfg) for t in trial_list for arm in (*arms, SWEEP)]
     jobs = jobs or min(2, os.cpu_count() or 1)
     results: list[dict[str, Any]] = []
+    failures = 0
     t0 = time.perf_counter()
     if progress:
         _progress(0, len(work), t0)
-    if jobs <= 1:
-        for job in work:
-            results.append(run_trial_arm(job))
-            if progress:
-                _progress(len(results), len(work), t0)
+    stream: Iterable[dict[str, Any]]
+    pool = None
+    if executor == "dask":
+        stream = _run_dask(work, scheduler, jobs)
+    elif jobs <= 1:
+        stream = (run_trial_arm(job) for job in work)
     else:
-        ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(jobs, initializer=_worker_init) as pool:
-            for result in pool.imap_unordered(run_trial_arm, work):
-                results.append(result)
-                if progress:
-                    _progress(len(results), len(work), t0)
+        pool = multiprocessing.get_context("spawn").Pool(jobs, initializer=_worker_init)
+        stream = pool.imap_unordered(run_trial_arm, work)
+    try:
+        for result in stream:
+            results.append(result)
+            failures += bool(result.get("failure")) or bool(result.get("collisions"))
+            if progress:
+                _progress(len(results), len(work), t0, failures)
+    except BaseException:
+        if pool is not None:
+            pool.terminate()
+        raise
+    if pool is not None:
+        pool.close()
+        pool.join()
     order = [*arms, SWEEP]
     results.sort(key=lambda r: (r["trial"], order.index(r["arm"])))
     results = mark_blocked(results)

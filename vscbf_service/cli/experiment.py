@@ -68,7 +68,7 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
                        gains=args.gains)
     table = run_campaign(
         args.trials, args.seed, out_dir=Path(args.out), jobs=args.jobs, settings=settings,
-        preset=args.gains, progress=not args.quiet,
+        preset=args.gains, progress=not args.quiet, executor=args.executor, scheduler=args.scheduler,
     )
     print(markdown_table(table))
     print(json.dumps(jsonable(table), indent=2))
@@ -122,7 +122,12 @@ def register(subparsers: Any) -> None:
     camp.add_argument("--jobs", type=int, default=None, help="worker processes (default: min(2, cores))")
     camp.add_argument("--scale", type=float, default=0.75, help="render resolution relative to 640x480")
     camp.add_argument("--gains", choices=["tuned", "paper"], default="tuned")
-    camp.add_argument("--quiet", action="store_true", help="no progress bar")
+    camp.add_argument("--quiet", action="store_true", help="no progress line on stderr")
+    camp.add_argument("--executor", choices=["process", "dask"], default="process",
+                      help="where the runs go: worker processes here (--jobs of them) or a "
+                      "dask.distributed cluster (--scheduler; without one a LocalCluster of --jobs workers)")
+    camp.add_argument("--scheduler", default=None,
+                      help="the dask scheduler's address, e.g. tcp://HOST:8786 (with --executor dask)")
     camp.set_defaults(func=_cmd_campaign)
 
     bench = sub.add_parser("bench", help="benchmarks of the rendered loop (same as `vscbf bench sim`)")
