@@ -115,7 +115,9 @@ def make_trial(cfg: VscbfConfig, base: SceneSpec, index: int, seed: int, setting
         xy = np.array(base.place.xy_m) + rng.uniform(-1, 1, 2) * settings.object_jitter_m
         marker = np.array([*xy, 0.003])
         # where the marker starts in the (nominal) image, at least start_offset_px from y_d2
-        y0 = rng.uniform([90.0, 70.0], [size[0] - 90.0, size[1] - 70.0])
+        # above the gripper: the fingers fill the image's lower corners and the fiducial
+        # its lower middle (from v ≈ 0.62 H down, camera tilted towards the gripper)
+        y0 = rng.uniform([0.2 * size[0], 70.0], [0.8 * size[0], 0.6 * size[1]])
         if np.linalg.norm(y0 - y_d2) < settings.start_offset_px:
             continue
         R = down_rotation(start_yaw + rng.uniform(-0.4, 0.4))
