@@ -214,7 +214,8 @@ def test_dask_executor_on_a_local_cluster_gives_the_local_pools_results(tmp_path
     assert _without_wall_times(tmp_path / "pool" / "trials.json") == _without_wall_times(
         tmp_path / "dask" / "trials.json")
     pool_table.pop("wall_time_s"), dask_table.pop("wall_time_s")
-    assert json.dumps(jsonable(pool_table), sort_keys=True) == json.dumps(jsonable(dask_table), sort_keys=True)
+    as_text = [json.dumps(jsonable(t), sort_keys=True) for t in (pool_table, dask_table)]
+    assert as_text[0] == as_text[1]
 
 
 def test_executor_errors_name_the_choices():

@@ -168,8 +168,11 @@ EXECUTORS = ("process", "dask")
 
 
 def _run_dask(work: list[TrialJob], scheduler: str | None, jobs: int) -> Iterator[dict[str, Any]]:
-    """Run the jobs on a dask.distributed cluster (``scheduler``: its address; None: a
-    LocalCluster of ``jobs`` single-threaded worker processes on 127.0.0.1), as they finish."""
+    """Run the jobs on a dask.distributed cluster; yield the results as they finish.
+
+    ``scheduler``: the cluster's address; None: a LocalCluster of ``jobs`` single-threaded
+    worker processes on 127.0.0.1.
+    """
     try:
         from dask.distributed import Client, LocalCluster, as_completed
     except ImportError as error:  # an optional dependency

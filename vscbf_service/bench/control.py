@@ -86,11 +86,13 @@ def bench_control(
         original = sf.solve
 
         def capture(
-            u_nom: np.ndarray, P: np.ndarray, rows: Any,
+            u_nom: np.ndarray, P: np.ndarray, rows: Any, fov: Any = None, *,
             _orig: Any = original, _store: dict[str, Any] = captured,
         ) -> FilterResult:
+            # the paired comparison below solves the obstacle rows alone (the comparator
+            # has no field-of-view rows)
             _store["args"] = (u_nom.copy(), P.copy(), list(rows))
-            return _orig(u_nom, P, rows)
+            return _orig(u_nom, P, rows, fov)
 
         sf.solve = capture  # type: ignore[method-assign]
         q = scenario.q0.copy()

@@ -19,6 +19,32 @@ from vscbf_service.record.run_dir import write_run_metadata
 
 def _cmd_paper(args: argparse.Namespace) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
+    from vscbf_service.record.run_record import load_run_record
+    from vscbf_service.report.plots import plot_h_modes, series_from_record
+
+    out = Path(args.out)
+    if args.mode != "both":
+        summary = _paper_run(args, args.mode, out)
+        return 0 if _safe_and_done(summary) else 1
+    summaries = {mode: _paper_run(args, mode, out / mode) for mode in ("exact", "off")}
+    size = (summaries["exact"]["_size"], summaries["exact"]["_size_v"])
+    series = {mode: series_from_record(load_run_record(out / mode, mode=mode), size) for mode in summaries}
+    figure = plot_h_modes(series, out)
+    both = {mode: {k: v for k, v in s.items() if not k.startswith("_")} for mode, s in summaries.items()}
+    (out / "summary.json").write_text(json.dumps(jsonable({**both, "h_modes_plot": str(figure)}), indent=2))
+    print(f"h_i(t) of both modes: {figure}", file=sys.stderr)
+    return 0 if _safe_and_done(summaries["exact"]) else 1
+
+
+def _safe_and_done(summary: dict[str, Any]) -> bool:
+    return bool(
+        summary["converged"] and summary["placed"] and float(summary["min_h"]) >= 0
+        and float(summary["min_clearance_m"]) > 0
+    )
+
+
+def _paper_run(args: argparse.Namespace, mode: str, out: Path) -> dict[str, Any]:
+    """One run of the paper task in ``mode``: summary.json, record and plots in ``out``; the summary."""
     import dataclasses
 
     from sim.closed_loop import ExperimentSettings
@@ -29,32 +55,28 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     from vscbf_service.report.plots import plot_run, series_from_record
 
     cfg = load_config(args.config) if args.config else preset_config(args.gains)
-    cfg = with_mode(cfg, args.mode)
+    cfg = with_mode(cfg, mode)
     spec = load_scene(args.scene)
     settings = dataclasses.replace(ExperimentSettings(), servo_timeout_s=args.servo_timeout)
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_run_metadata(
-        out, cfg, command="experiment paper", gains=args.config or args.gains, scene=args.scene,
-        mode=args.mode,
+        out, cfg, command="experiment paper", gains=args.config or args.gains, scene=args.scene, mode=mode,
     )
     result = run_paper_task(cfg, spec, out_dir=out, settings=settings)
     summary = dict(result.summary)
     summary["gains"] = args.config or args.gains
     summary["scene"] = args.scene
-    record = load_run_record(out, mode=args.mode)
-    files = plot_run(series_from_record(record, (spec.camera.width_px, spec.camera.height_px)), out)
+    size = (spec.camera.width_px, spec.camera.height_px)
+    record = load_run_record(out, mode=mode)
+    files = plot_run(series_from_record(record, size), out)
     summary["plots"] = [str(f) for f in files]
     summary["record"] = str(result.record_path)
     (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=2))
     print(json.dumps(jsonable(summary), indent=2))
-    ok = (
-        summary["converged"] and summary["placed"] and float(summary["min_h"]) >= 0  # type: ignore[arg-type]
-        and float(summary["min_clearance_m"]) > 0  # type: ignore[arg-type]
-    )
     if summary["finding"]:
-        print(f"finding: {summary['finding']}", file=sys.stderr)
-    return 0 if ok else 1
+        print(f"finding ({mode}): {summary['finding']}", file=sys.stderr)
+    summary["_size"], summary["_size_v"] = size
+    return summary
 
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
@@ -104,7 +126,9 @@ def register(subparsers: Any) -> None:
         "paper", help="the paper's grasp-and-place task (y_d1 = [461, 460], then y_d2 = [359, 258])"
     )
     paper.add_argument("--out", default="runs/experiment-paper", help="output directory")
-    paper.add_argument("--mode", choices=["exact", "paper", "off"], default="exact", help="safety filter")
+    paper.add_argument("--mode", choices=["exact", "paper", "off", "both"], default="exact",
+                       help="safety filter; both: exact and off into OUT/exact and OUT/off, and their "
+                       "h_i(t) on one figure (OUT/h_modes.png)")
     paper.add_argument(
         "--gains", choices=["tuned", "paper"], default="tuned",
         help="gain preset: the project's tuned defaults (config/core.toml) "

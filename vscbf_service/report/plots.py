@@ -255,6 +255,34 @@ def plot_campaign_h(runs: Mapping[str, Sequence[RunSeries]], out_dir: Path) -> P
     return _save(fig, out_dir / "campaign_h.png")
 
 
+def plot_h_modes(runs: Mapping[str, RunSeries], out_dir: Path) -> Path:
+    """Write ``h_modes.png``: h_i(t) of the same task under each filter mode, on one figure.
+
+    One colour per mode, one line style per obstacle; h = 0 and the contacts' side marked.
+    Returns the file.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    styles = ("-", "--", ":", "-.")
+    for k, (mode, series) in enumerate(runs.items()):
+        colour = f"C{k}"
+        for i, name in enumerate(series.names):
+            h = np.asarray(series.h, dtype=float).reshape(len(series.t_s), -1)[:, i]
+            if np.isfinite(h).any():
+                ax.plot(series.t_s, h, styles[i % len(styles)], color=colour, lw=1.0, label=f"{mode}: {name}")
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("h_i [m]")
+    ax.set_title("h_i(t) by filter mode (below 0: the paper's safe set is left)")
+    ax.legend(fontsize=7, ncol=2)
+    return _save(fig, out_dir / "h_modes.png")
+
+
 def _save(fig: Any, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
