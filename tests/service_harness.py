@@ -35,7 +35,7 @@ __all__ = ["FaultyCamera", "Harness", "StopLog", "free_port", "harness_config"]
 
 
 class FaultyCamera(CameraSource):
-    """``inner`` with faults switched on by a test: ``freeze``, ``blank``, ``nan_depth_over``."""
+    """``inner`` with faults switched on by a test: ``freeze``, ``blank``, ``nan_depth_over``, ``shift_px``."""
 
     def __init__(self, inner: CameraSource):
         super().__init__()
@@ -45,6 +45,8 @@ class FaultyCamera(CameraSource):
         self.blank = False
         #: marker id whose surroundings get NaN depth
         self.nan_depth_over: int | None = None
+        #: the whole view shifted this many pixels to the right (the camera turned on its mount)
+        self.shift_px = 0
         #: when each fault first took effect (host monotonic [s])
         self.fault_s: dict[str, float] = {}
         self.last_frame_s = float("nan")
@@ -80,6 +82,12 @@ class FaultyCamera(CameraSource):
             self.fault_s.setdefault("blank", time.monotonic())
         if self.nan_depth_over is not None:
             frame = self._nan_depth(frame, self.nan_depth_over)
+        if self.shift_px:
+            frame = dataclasses.replace(
+                frame, color=np.roll(np.asarray(frame.color), self.shift_px, axis=1),
+                depth_m=np.roll(np.asarray(frame.depth_m), self.shift_px, axis=1),
+            )
+            self.fault_s.setdefault("shift", time.monotonic())
         self.last_frame_s = time.monotonic()
         return frame
 

@@ -152,8 +152,13 @@ def test_the_sweep_decides_which_trials_are_blocked():
     assert mark_blocked(results[:4])[0]["blocking"] is True
 
 
+@pytest.mark.xfail(strict=True, reason=(
+    "issue 13, not done: with the camera tilted towards the gripper the trials are new and none "
+    "of seed 0's first 10 is blocked (the posts stand 6-33 mm clear of the swept gripper); the "
+    "blockers must be re-derived for the new view (docs/campaign.md)"))
 def test_a_blocked_trial_is_swept_into_and_its_collision_explained():
-    # trial 21 of seed 0: the post stands under the gripper, which the camera does not see
+    # trial 21 of seed 0 (camera looking straight down): the post stood under the gripper,
+    # which the camera did not see
     s = CampaignSettings(servo_timeout_s=1.0)
     trial = make_trial(CFG, BASE, 21, 0, s)
     sweep = run_trial_arm(TrialJob(trial, SWEEP, s, CFG))
@@ -169,7 +174,9 @@ def test_a_blocked_trial_is_swept_into_and_its_collision_explained():
 
 
 def test_one_short_trial_runs_for_every_arm():
-    s = CampaignSettings(scale=0.5, servo_timeout_s=3.0)
+    # at the campaign's render scale (0.75): at 0.5 the 4 mm gripper fiducial is 13 px across
+    # and y_xi cannot be measured
+    s = CampaignSettings(servo_timeout_s=3.0)
     trial = make_trial(preset_config("tuned"), BASE, 1, 0, s)
     for arm in ("exact", "ibvs"):
         r = run_trial_arm(TrialJob(trial, arm, s, CFG))

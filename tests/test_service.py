@@ -181,6 +181,25 @@ def test_markers_leaving_the_image_stop_the_arm_in_a_servo_phase(harness):
     print("markers leave:", timing)
 
 
+def test_a_camera_that_slips_on_its_mount_stops_the_arm(harness):
+    h = harness.start()
+    h.wait_for(lambda: moving(h), 40, "the arm moving")
+    y_xi = h.service.core.y_xi.copy()
+    assert np.linalg.norm(y_xi - h.service.cfg.camera.end_effector_px) > 10  # measured, not the default
+    h.camera.shift_px = 8  # the view (the gripper's fiducial with it) moves 8 px
+    h.wait_for(lambda: h.service.fault is not None, 2, "the end_effector_slipped fault")
+    assert h.service.fault.kind == "end_effector_slipped"
+    assert "moved on its mount" in h.service.fault.cause
+    timing = check_stop_timing(h, "end_effector_slipped", h.camera.fault_s["shift"] - FRAME_PERIOD_S)
+    assert h.service.task.phase == "failed"
+    h.service.request_stop("end of test")
+    h.join()
+    check_record(h)
+    measured = [e for e in h.events() if e["kind"] == "end_effector"]
+    assert len(measured) == 1 and np.allclose(measured[0]["data"]["y_xi_px"], y_xi)
+    print("camera slips:", timing)
+
+
 def test_invalid_depth_over_an_obstacle_stops_the_arm(harness):
     h = harness.start()
     # an obstacle in view: wait for a cycle that measured one
