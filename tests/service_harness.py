@@ -35,7 +35,7 @@ __all__ = ["FaultyCamera", "Harness", "StopLog", "free_port", "harness_config"]
 
 
 class FaultyCamera(CameraSource):
-    """``inner`` with faults switched on by a test: ``freeze``, ``blank``, ``nan_depth_over``, ``shift_px``."""
+    """``inner`` with faults a test switches on: ``freeze``, ``blank``, ``nan_depth_over``, ``shift_px``."""
 
     def __init__(self, inner: CameraSource):
         super().__init__()
