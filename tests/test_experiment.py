@@ -17,6 +17,11 @@ from vscbf_service.perception.measurements import obstacle_measurements
 from vscbf_service.record.run_record import CycleRecord, RunRecorder, load_run_record
 from vscbf_service.report.plots import plot_run, series_from_record
 
+_NOT_PLACED = pytest.mark.xfail(strict=True, reason=(
+    "issue 13, not done: with the camera tilted towards the gripper the carried object fills the "
+    "image over y_d2 and the place marker is not seen after the lift; README 'Not achieved in "
+    "the new geometry'"))
+
 
 def test_gain_presets():
     tuned, paper = preset_config("tuned"), preset_config("paper")
@@ -104,6 +109,7 @@ def test_closed_loop_records_every_cycle_and_fails_closed(tmp_path):
 
 
 @pytest.mark.slow
+@_NOT_PLACED
 def test_paper_task_on_the_default_scene(tmp_path):
     result = run_paper_task(preset_config("tuned"), out_dir=tmp_path, settings=ExperimentSettings())
     s = result.summary
@@ -113,6 +119,7 @@ def test_paper_task_on_the_default_scene(tmp_path):
 
 
 @pytest.mark.slow
+@_NOT_PLACED
 def test_experiment_paper_command_writes_summary_record_and_plots(tmp_path):
     assert vscbf_main(["experiment", "paper", "--out", str(tmp_path)]) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())

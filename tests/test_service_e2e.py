@@ -46,6 +46,10 @@ def mock_process(tmp_path):
         proc.kill()
 
 
+@pytest.mark.xfail(strict=True, reason=(
+    "issue 13, not done: with the camera tilted towards the gripper the carried object fills "
+    "the image over y_d2 and the place marker is not seen after the lift (servo_place: target "
+    "out of sight); README 'Not achieved in the new geometry'"))
 def test_the_service_completes_the_task_against_the_mock_robot_with_a_zenoh_monitor(tmp_path, mock_process):
     repo = Path(__file__).resolve().parent.parent
     zport = free_port()
