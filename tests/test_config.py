@@ -219,3 +219,24 @@ def test_operating_limit_above_hardware_limit_is_refused(tmp_path):
 def test_non_finite_number_is_refused(tmp_path):
     _refusal(_write(tmp_path, "[filter]\nd_s_m = nan\n"), "filter.d_s_m")
     _refusal(_write(tmp_path, "[estimator]\ngamma = inf\n"), "estimator.gamma")
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ("[camera]\nend_effector_frames = 0\n", "camera.end_effector_frames"),
+        ("[camera]\nend_effector_tolerance_px = 0.0\n", "camera.end_effector_tolerance_px"),
+        ("[camera]\nself_mask_depth_m = -0.1\n", "camera.self_mask_depth_m"),
+        ("[filter]\nfov_margin_px = -1.0\n", "filter.fov_margin_px"),
+    ],
+)
+def test_issue_13_keys_are_checked(tmp_path, text, key):
+    _refusal(_write(tmp_path, text), key)
+
+
+def test_the_shipped_configs_measure_y_xi_from_the_fiducial_except_replay():
+    from vscbf_service.config import config_dir, load_config
+
+    for name in ("core.toml", "sim.toml", "paper-gains.toml", "ur3-d435i.toml"):
+        assert load_config(config_dir() / name).camera.end_effector_fiducial_id == 9, name
+    assert load_config(config_dir() / "replay.toml").camera.end_effector_fiducial_id == -1
