@@ -443,6 +443,7 @@ class ClosedLoop:
             solver_status=step.solver_status if step is not None else "",
             slack=step.slack if step is not None else 0.0,
             target_outcome=outcome,
+            fov_h_px={c.name: c.h for c in step.fov} if step is not None else {},
         ))
 
     # -- phases ------------------------------------------------------------------------

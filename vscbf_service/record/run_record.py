@@ -55,6 +55,8 @@ class CycleRecord(NamedTuple):
     solver_status: str
     slack: float
     target_outcome: str
+    #: the field-of-view barriers of a servo cycle in ``exact`` mode [px] (MATH.md §8)
+    fov_h_px: Mapping[str, float] = {}
 
 
 def _clean(x: Any) -> Any:

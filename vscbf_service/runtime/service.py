@@ -701,6 +701,7 @@ class Service:
             "y_d_px": y_d,
             "dy_px": dy,
             "h_m": h,
+            "fov_h_px": {c.name: c.h for c in step.fov} if step is not None else {},
             "u_nom_rad_s": step.u_nom if step is not None else np.zeros(6),
             "u_rad_s": u,
             "theta_rel_err": None,

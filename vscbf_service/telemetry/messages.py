@@ -73,6 +73,9 @@ STATE_FIELDS: Mapping[str, str] = {
     "constraints": "one object per visible obstacle (see the constraint fields)",
     "h_m": "barrier h_i per obstacle name [m]",
     "active_constraints": "names of the obstacles whose constraint binds",
+    "fov_h_px": "the field-of-view barriers (fov_left, fov_right, fov_top, fov_bottom) of a servo "
+    "cycle in exact mode: the target's distance beyond filter.fov_margin_px [px]; empty otherwise",
+    "active_fov": "names of the field-of-view rows that bind",
     "slack_m_s": "total slack used by the filter [m/s]",
     "scaled_by": "factor the command was scaled by to respect the speed limits [1]",
     "solver_status": "the QP solver's status",
@@ -250,6 +253,8 @@ def state_message(
         "constraints": constraints,
         "h_m": {c["name"]: c["h_m"] for c in constraints},
         "active_constraints": [c["name"] for c in constraints if c["active"]],
+        "fov_h_px": {c.name: finite_or_none(c.h) for c in step.fov},
+        "active_fov": [c.name for c in step.fov if c.active],
         "slack_m_s": finite_or_none(step.slack),
         "scaled_by": finite_or_none(step.scaled_by),
         "solver_status": str(step.solver_status),
