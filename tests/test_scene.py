@@ -79,6 +79,9 @@ def paper_data():
         (lambda d: d["camera"].update(depth_range_m=[2.0, 1.0]), "camera.depth_range_m"),
         (lambda d: d["object"].update(marker_size_m=0.2), "object.marker_size_m"),
         (lambda d: d.pop("place"), "place"),
+        # an obstacle's id
+        (lambda d: d.update(gripper={"fiducial_marker_id": 3}), "gripper.fiducial_marker_id"),
+        (lambda d: d.update(gripper={"fiducial_size_m": -0.004}), "gripper.fiducial_size_m"),
     ],
 )
 def test_scene_errors_name_the_key(edit, key):
@@ -190,3 +193,12 @@ def test_clearance_is_mj_geom_distance(scene, model, kin):
         clearance.min_m, abs=1e-6
     )
     assert mujoco.mj_geomDistance is not None
+
+
+def test_the_gripper_fiducial_is_on_by_default_and_can_be_left_off():
+    data = paper_data()
+    assert scene_from_mapping(data).gripper.fiducial is not None
+    assert 'name="fiducial_marker"' in build_mjcf(scene_from_mapping(data))
+    data["gripper"] = {"fiducial_marker_id": -1}
+    bare = scene_from_mapping(data)
+    assert bare.gripper.fiducial is None and 'name="fiducial_marker"' not in build_mjcf(bare)
