@@ -154,7 +154,7 @@ def test_the_sweep_decides_which_trials_are_blocked():
 
 @pytest.mark.xfail(strict=True, reason=(
     "issue 13, not done: with the camera tilted towards the gripper the trials are new and none "
-    "of seed 0's first 10 is blocked (the posts stand 6-33 mm clear of the swept gripper); the "
+    "of seed 0's 100 is blocked (the posts stand 4.7-38.7 mm clear of the swept gripper); the "
     "blockers must be re-derived for the new view (docs/campaign.md)"))
 def test_a_blocked_trial_is_swept_into_and_its_collision_explained():
     # trial 21 of seed 0 (camera looking straight down): the post stood under the gripper,
