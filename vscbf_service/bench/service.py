@@ -1,11 +1,14 @@
 """``vscbf bench service``: the service loop's latency and the camera rate it sustains.
 
 The workload is the real one: the frames of a closed-loop run of the paper's task (the
-rendered simulation, ``sim.closed_loop.ClosedLoop``), taken from the place servo with
+rendered simulation, ``sim.closed_loop.ClosedLoop``), taken from the grasp servo with
 obstacle_a in view, so that perception finds the markers, both estimators update and
-the safety filter solves a QP whose constraint is active. These frames, with the joint
+the safety filter solves a QP whose constraint is active (:data:`BENCH_PHASE`: the place
+servo until issue 13; with the camera tilted towards the gripper the carried object hides
+the place marker). y_ξ is the value the closed loop measured from the gripper's fiducial,
+given to the service. These frames, with the joint
 angles they were rendered at, are replayed into the *whole* service (camera thread and
-frame slot, perception, task sequencer in its place servo, control core, speedj over
+frame slot, perception, task sequencer in that servo phase, control core, speedj over
 RTDE to the mock robot in its own process, Zenoh telemetry, the run record) at a given
 camera rate. Rendering is done beforehand: a real camera renders nothing in the
 service's process.
@@ -41,6 +44,8 @@ from vscbf_service.config import VscbfConfig, config_dir, load_config
 from vscbf_service.frame import Frame
 
 DEFAULT_RATES_HZ = (30.0, 60.0, 90.0, 120.0, 150.0, 200.0, 250.0)
+#: the task phase whose frames are replayed
+BENCH_PHASE = "servo_grasp"
 
 
 class FrameBank(CameraSource):
@@ -72,8 +77,10 @@ class FrameBank(CameraSource):
                                    frame_number=self._number)
 
 
-def record_bank(cfg: VscbfConfig, n_frames: int = 120) -> list[tuple[Frame, tuple[float, ...]]]:
-    """The frames of the place servo of a rendered closed-loop run, with their joint angles."""
+def record_bank(
+    cfg: VscbfConfig, n_frames: int = 120
+) -> tuple[list[tuple[Frame, tuple[float, ...]]], tuple[float, float]]:
+    """The frames of :data:`BENCH_PHASE` of a rendered closed-loop run and their joint angles; y_ξ [px]."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import dataclasses as dc
 
@@ -88,19 +95,21 @@ def record_bank(cfg: VscbfConfig, n_frames: int = 120) -> list[tuple[Frame, tupl
     task.features = loop.features
     bank: list[tuple[Frame, tuple[float, ...]]] = []
     try:
-        while task.phase != "servo_place" and not task.finished and loop.sim.time_s < 120.0:
+        y_xi = loop.calibrate_end_effector().y_px
+        assert y_xi is not None
+        while task.phase != BENCH_PHASE and not task.finished and loop.sim.time_s < 120.0:
             loop.cycle("", plan_with=task)
-        if task.phase != "servo_place":
+        if task.phase != BENCH_PHASE:
             why = task.failure or task.phase
-            raise RuntimeError(f"the closed loop did not reach the place servo ({why})")
-        while len(bank) < n_frames and task.phase == "servo_place":  # its first seconds: filter at work
+            raise RuntimeError(f"the closed loop did not reach {BENCH_PHASE} ({why})")
+        while len(bank) < n_frames and task.phase == BENCH_PHASE:  # its first seconds: filter at work
             q = tuple(float(v) for v in loop.q)
             loop.cycle("", plan_with=task)
             assert loop.last_frame is not None
             bank.append((loop.last_frame, q))
     finally:
         loop.close()
-    return bank
+    return bank, (float(y_xi[0]), float(y_xi[1]))
 
 
 def _free_port() -> int:
@@ -112,7 +121,7 @@ def _free_port() -> int:
 
 
 def _run_at(cfg: VscbfConfig, bank: list[tuple[Frame, tuple[float, ...]]], rate_hz: float, seconds: float,
-            run_dir: Path) -> dict[str, Any]:
+            run_dir: Path, y_xi_px: tuple[float, float]) -> dict[str, Any]:
     from drivers.rtde.client import RTDEClient
     from sim.scene import load_scene
     from vscbf_service.runtime.service import Service
@@ -123,6 +132,8 @@ def _run_at(cfg: VscbfConfig, bank: list[tuple[Frame, tuple[float, ...]]], rate_
         cfg,
         loop=dataclasses.replace(cfg.loop, rate_hz=rate_hz),
         task=dataclasses.replace(cfg.task, goal_px=1e-9),  # the servo never ends
+        # y_ξ given (the closed loop measured it; the replayed frames need not start still)
+        camera=dataclasses.replace(cfg.camera, end_effector_fiducial_id=-1, end_effector_px=y_xi_px),
         rtde=dataclasses.replace(cfg.rtde, speedj_time_s=max(cfg.rtde.speedj_time_s, 1.0 / rate_hz)),
         service=dataclasses.replace(
             cfg.service, frame_timeout_s=max(cfg.service.frame_timeout_s, 2.5 / rate_hz)
@@ -136,7 +147,7 @@ def _run_at(cfg: VscbfConfig, bank: list[tuple[Frame, tuple[float, ...]]], rate_
         marker_ids=(spec.object.marker.marker_id, spec.place.marker.marker_id, spec.obstacle_ids),
     )
     # the place servo of the task, as in the frames
-    service.task.start_at("servo_place", 0.0, "benchmark")
+    service.task.start_at(BENCH_PHASE, 0.0, "benchmark")
     active = []
     publish = telemetry.publish_state
 
@@ -197,7 +208,7 @@ def bench_service(
     """
     cfg = cfg if cfg is not None else load_config(config_dir() / "sim.toml")
     t0 = time.perf_counter()
-    bank = record_bank(cfg)
+    bank, y_xi = record_bank(cfg)
     record_s = time.perf_counter() - t0
     ports = {"rtde": _free_port(), "secondary": _free_port(), "dashboard": _free_port()}
     cfg = dataclasses.replace(
@@ -217,7 +228,7 @@ def bench_service(
         with tempfile.TemporaryDirectory(prefix="vscbf-bench-") as tmp:
             for r in sorted({rate_hz, *rates_hz}):
                 length_s = latency_seconds if r == rate_hz else seconds
-                runs.append(_run_at(cfg, bank, r, length_s, Path(tmp) / f"rate-{r:g}"))
+                runs.append(_run_at(cfg, bank, r, length_s, Path(tmp) / f"rate-{r:g}", y_xi))
                 if r > rate_hz and runs[-1]["dropped"] > 0 and r >= 90.0:
                     break  # the first rate that drops ends the sweep
             if compare_marker_search:
@@ -225,7 +236,7 @@ def bench_service(
                     "inline" if cfg.service.marker_search == "background" else "background")
                 ocfg = dataclasses.replace(cfg, service=dataclasses.replace(cfg.service, marker_search=other))
                 comparison = {cfg.service.marker_search: next(x for x in runs if x["rate_hz"] == rate_hz),
-                              other: _run_at(ocfg, bank, rate_hz, latency_seconds, Path(tmp) / other)}
+                              other: _run_at(ocfg, bank, rate_hz, latency_seconds, Path(tmp) / other, y_xi)}
     finally:
         mock.terminate()
         try:
