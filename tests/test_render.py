@@ -89,12 +89,19 @@ def test_projection_finds_the_marker_centre(setup):
 def test_out_of_range_depth_is_nan(setup):
     _scene, model, sim, renderer = setup
     near = RgbdRenderer(model, CAMERA_NAME, 320, 240, depth_range_m=(0.07, 0.2))
+    wide = RgbdRenderer(model, CAMERA_NAME, 320, 240, depth_range_m=(0.001, 100.0))
     try:
         frame = near.render(sim.data)
-        assert np.isnan(frame.depth_m).all()  # the table is ~0.3 m away
+        z = np.asarray(wide.render(sim.data).depth_m)
+        # the table is ~0.3 m away and beyond the range; the gripper, in view, partly inside it
+        outside = ~((z >= 0.07) & (z <= 0.2))
+        assert outside.mean() > 0.5
+        assert np.isnan(frame.depth_m[outside]).all()
+        assert np.allclose(frame.depth_m[~outside], z[~outside], atol=1e-6)
         assert frame.color.shape == (240, 320, 3)
     finally:
         near.close()
+        wide.close()
     # the far plane: reversed-Z buffer value 0 means nothing was hit
     assert np.isnan(renderer._metric_depth(np.zeros((2, 2), np.float32))).all()
     assert mujoco.mjtDepthMap.mjDEPTH_ZEROFAR is not None

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import os
 import subprocess
@@ -27,8 +29,11 @@ def test_the_three_set_ups_load_and_differ_where_they_should():
     assert sim.rtde.host == "127.0.0.1" and real.rtde.host != "127.0.0.1"
     assert real.service.realtime_priority > 0 and real.service.lock_memory
     # everything not set is core.toml's: the control core is the same in all three
+    # (but a recording need not show the gripper's fiducial: replay's y_ξ is given)
     for cfg in (sim, real, replay):
-        assert cfg.estimator == core.estimator and cfg.filter == core.filter and cfg.camera == core.camera
+        assert cfg.estimator == core.estimator and cfg.filter == core.filter
+        assert dataclasses.replace(cfg.camera, end_effector_fiducial_id=9) == core.camera
+    assert replay.camera.end_effector_fiducial_id == -1
     assert sim.telemetry.listen == ("tcp/127.0.0.1:7447",) and not sim.telemetry.multicast_scouting
 
 
