@@ -21,10 +21,10 @@ from vscbf_service.errors import VscbfError
 
 
 #: named start poses of the benchmark [rad]: the scene's start, and (paper scene) a view
-#: of the object and all three obstacles
+#: of the object and two obstacles through the camera tilted towards the gripper (issue 13)
 BENCH_START_POSES: dict[str, tuple[float, ...] | None] = {
     "start": None,
-    "obstacles": (1.9707, -2.0881, 1.1636, -1.0961, -1.7516, 0.0238),
+    "obstacles": (2.1107, -1.6955, 1.4631, -1.5741, -1.6166, -2.6932),
 }
 
 
@@ -68,6 +68,9 @@ def bench_closed_loop(
     visible: list[int] = []
     target_frames = servo_frames = 0
     loop.renderer.render(loop.sim.data)  # GL warm-up, not timed
+    loop.calibrate_end_effector()  # y_ξ and the gripper's silhouette, the arm held, not timed
+    loop.stats = type(loop.stats)()  # the benchmark's frames only
+    q0 = loop.q
     t_sim0 = loop.sim.time_s
     wall0 = time.perf_counter()
     try:

@@ -89,6 +89,8 @@ def test_closed_loop_records_every_cycle_and_fails_closed(tmp_path):
 
     loop = ClosedLoop(cfg, spec, record_path=tmp_path / "record.jsonl", noise=noise)
     try:
+        loop.calibrate_end_effector()  # y_ξ and the gripper's silhouette first, the arm held
+        calibration = loop.stats.cycles
         for _ in range(3):
             out = loop.cycle("excite", u_reference=np.full(6, 0.05))
             assert out.step is not None and out.step.ok
@@ -99,10 +101,11 @@ def test_closed_loop_records_every_cycle_and_fails_closed(tmp_path):
     finally:
         loop.close()
     run = load_run_record(tmp_path)
-    assert len(run.t_s) == 4 and run.phase[:3] == ["excite"] * 3
-    assert run.u[3] == pytest.approx(np.zeros(6)) and not run.ok[3]
+    assert len(run.t_s) == calibration + 4 and run.phase[:calibration] == ["calibrate"] * calibration
+    assert run.phase[calibration:calibration + 3] == ["excite"] * 3
+    assert run.u[calibration + 3] == pytest.approx(np.zeros(6)) and not run.ok[calibration + 3]
     assert np.all(np.isfinite(run.clearance_m)) and run.clearance_m.min() > 0
-    assert np.isfinite(run.theta_rel_err[:3]).all()
+    assert np.isfinite(run.theta_rel_err[calibration:calibration + 3]).all()
     files = plot_run(series_from_record(run), tmp_path / "plots")
     assert {f.name for f in files} >= {"h.png", "pixel_error.png", "theta_error.png", "joint_speeds.png",
                                        "image_trajectory.png", "clearance.png"}
