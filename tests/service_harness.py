@@ -101,7 +101,8 @@ class FaultyCamera(CameraSource):
                 continue
             pts = c.reshape(4, 2)
             centre = pts.mean(axis=0)
-            half = 3.0 * float(np.max(np.abs(pts - centre)))
+            # the whole obstacle: through the tilted camera its side extends well below its marker
+            half = 8.0 * float(np.max(np.abs(pts - centre)))
             h, w = frame.depth_m.shape
             u0, u1 = int(max(centre[0] - half, 0)), int(min(centre[0] + half, w))
             v0, v1 = int(max(centre[1] - half, 0)), int(min(centre[1] + half, h))
