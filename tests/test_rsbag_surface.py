@@ -273,11 +273,13 @@ def test_paused_seek_as_pyrealsense2(recorded):
     """A paused seek(T): get_position() is T and the picture is each stream's last frame at or before T.
 
     pyrealsense2 does this on its reader thread, which races the caller: in some runs
-    a frameset queued before the seek comes first. So ours must follow librealsense's
-    rule on every seek, and agree with pyrealsense2's answers on all but one.
+    a frameset queued before the seek comes first (in one CI run, 3 of the 6 seeks). So
+    ours must follow librealsense's rule on every seek, and each of pyrealsense2's answers
+    must be the rule's or one of the frames queued at the start, before the seek.
     """
     path, theirs = recorded
     times = frame_times(path)
+    queued_at_start = sorted(times, key=lambda n: max(times[n]))[:3]
     agree = 0
     for t_ms, position, their_number in zip(
         SEEKS_MS, theirs["seek_position_ns"], theirs["seek_frame_number"], strict=True
@@ -295,9 +297,11 @@ def test_paused_seek_as_pyrealsense2(recorded):
         want = max(before) if before else min(times)
         assert number == want
         agree += number == int(their_number)
+        if path.suffix == ".bag":
+            assert int(their_number) in (number, *queued_at_start), (t_ms, number, int(their_number))
         pipe.stop()
     if path.suffix == ".bag":
-        assert agree >= len(SEEKS_MS) - 1, (agree, list(theirs["seek_frame_number"]))
+        assert agree >= 1, (agree, list(theirs["seek_frame_number"]))
 
 
 def test_device_and_sensor_info(recorded):
